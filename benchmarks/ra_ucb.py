@@ -15,8 +15,11 @@ Sections (each runs in its own process, so its peak RSS is its own)::
                    bytes the exact method must stream once per episode (the kernel cache:
                    live next states x centers of the next step, 8 bytes each) divided by the
                    machine's streaming bandwidth measured in the same run (best of a numpy
-                   sum and a tiled BLAS product over 1 GiB, before and after); prints
-                   ``floor_ratio: <wall / floor>``
+                   sum and a tiled BLAS product over 1 GiB, before and after, one thread,
+                   as the solver); prints ``floor_ratio: <wall / floor>``
+    exact_once_2threads  the same with n_jobs=2 (the cache products split over both cores);
+                   its floor uses the best bandwidth of both cores reading together;
+                   prints ``floor_ratio_2threads: <wall / floor>``
     every_episode  T = 1000, resample="every_episode"
     nystrom        T = 1000 (returns compared with exact_once's) and T = 10000
 
@@ -37,6 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +57,7 @@ from riskrl.risk import CVaR  # noqa: E402
 
 AGENT = dict(n_samples=50, beta=1.0, length_scale=0.2, seed=0)
 RISK = CVaR(0.1)
-SECTIONS = ("reference", "exact_once", "every_episode", "nystrom")
+SECTIONS = ("reference", "exact_once", "exact_once_2threads", "every_episode", "nystrom")
 
 
 def peak_rss_mb() -> float:
@@ -79,6 +83,14 @@ def bandwidth_gbs(n_bytes: int = 2**30) -> dict[str, float]:
             stream_matmul(len(M), lambda s, e: M[s:e], W)
             best = min(best, time.perf_counter() - t)
     out["tiled_gemm"] = a.nbytes / best / 1e9
+    half = len(a) // 2
+    best = np.inf
+    with ThreadPoolExecutor(2) as pool:  # the machine's two cores reading together
+        for _ in range(4):
+            t = time.perf_counter()
+            list(pool.map(lambda sl: a[sl].sum(), (slice(0, half), slice(half, None))))
+            best = min(best, time.perf_counter() - t)
+    out["sum_2threads"] = a.nbytes / best / 1e9
     return out
 
 
@@ -137,15 +149,18 @@ def run_reference(T: int = 120) -> dict:
             "speedup": ref_wall / res["wall_s"], "speedup_cpu": ref_cpu / res["cpu_s"]}
 
 
-def run_exact_once(T: int = 1000) -> dict:
+def run_exact_once(T: int = 1000, n_jobs: int = 1) -> dict:
     bw0 = bandwidth_gbs()
-    agent, res = _train(T)
+    agent, res = _train(T, n_jobs=n_jobs)
     bw1 = bandwidth_gbs()
-    bw = max(*bw0.values(), *bw1.values())
+    # The floor uses the best bandwidth the solver's threads could reach: one thread's for
+    # n_jobs=1, both cores' for n_jobs=2.
+    keys = ("sum", "tiled_gemm") if n_jobs == 1 else ("sum", "tiled_gemm", "sum_2threads")
+    bw = max(max(bw0[k], bw1[k]) for k in keys)
     floor = res["bytes_streamed"] / (bw * 1e9)
     ev = evaluate(agent)
-    return {**res, "bandwidth_gbs_before": bw0, "bandwidth_gbs_after": bw1,
-            "floor_s": floor, "floor_ratio": res["wall_s"] / floor,
+    return {**res, "n_jobs": n_jobs, "bandwidth_gbs_before": bw0, "bandwidth_gbs_after": bw1,
+            "floor_bandwidth_gbs": bw, "floor_s": floor, "floor_ratio": res["wall_s"] / floor,
             "floor_ratio_cpu": res["cpu_s"] / floor, "eval_return": ev}
 
 
@@ -175,6 +190,7 @@ def _compare_returns(exact: dict, nys: dict) -> None:
 
 def _child(section: str, out: str) -> None:
     fn = {"reference": run_reference, "exact_once": run_exact_once,
+          "exact_once_2threads": lambda: run_exact_once(n_jobs=2),
           "every_episode": run_every_episode, "nystrom": run_nystrom}[section]
     res = fn()
     res["peak_rss_mb"] = peak_rss_mb()
@@ -211,6 +227,10 @@ def main() -> None:
                 print(f"exact_once_wall_s: {res['wall_s']:.1f}")
                 print(f"floor_s: {res['floor_s']:.1f}")
                 print(f"floor_ratio: {res['floor_ratio']:.2f}")
+            if section == "exact_once_2threads":
+                print(f"exact_once_2threads_wall_s: {res['wall_s']:.1f}")
+                print(f"floor_2threads_s: {res['floor_s']:.1f}")
+                print(f"floor_ratio_2threads: {res['floor_ratio']:.2f}")
             if section == "every_episode":
                 print(f"every_episode_wall_s: {res['wall_s']:.1f}")
             if section == "nystrom":

@@ -113,6 +113,34 @@ def test_cache_dropped_mid_run_equals_cached():
                                    rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("resample", ["once", "every_episode"])
+def test_two_threads_give_the_same_numbers(resample, monkeypatch):
+    """n_jobs=2 splits the streamed products and the fresh tiles at fixed boundaries: the
+    actions and the Q values are bit for bit those of one thread."""
+    from riskrl.agents import _kernel_cache
+
+    monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
+    kw = dict(risk=CVaR(0.2), n_samples=40, beta=0.7, length_scale=0.25, seed=3,
+              resample=resample)
+    one = RAUCB(SyntheticMDP(horizon=4), **kw)
+    h1 = one.learn(60)
+    two = RAUCB(SyntheticMDP(horizon=4), n_jobs=2, **kw)
+    h2 = two.learn(60)
+    assert max(lay.R for lay in two._layers) > 2048  # more than one tile per block
+    np.testing.assert_array_equal(h1.extra["actions"], h2.extra["actions"])
+    for h in range(4):
+        np.testing.assert_array_equal(one.q_values(PROBES, h), two.q_values(PROBES, h))
+
+
+def test_trained_agent_can_be_deep_copied():
+    import copy
+
+    agent = RAUCB(SyntheticMDP(horizon=3), n_samples=5, length_scale=0.3, n_jobs=2)
+    agent.learn(5)
+    twin = copy.deepcopy(agent)
+    np.testing.assert_array_equal(twin.q_values(PROBES, 0), agent.q_values(PROBES, 0))
+
+
 def test_q_is_clipped_to_the_return_range():
     agent = RAUCB(SyntheticMDP(horizon=4), beta=50.0, n_samples=4, length_scale=0.3)
     agent.learn(5)
@@ -163,10 +191,11 @@ def test_nystrom_low_rank_respects_its_rank():
     for layer in agent._layers:
         assert layer.n <= 8  # 2 landmarks per action block
         assert all(g.n_centers <= 2 for g in layer.groups)
-    # The cache holds landmark samples only: at most 8 columns (next step's landmarks).
-    assert all(layer.cache.shape[1] <= 8 for layer in agent._layers[:-1]
-               if layer.cache is not None)
-    assert agent.cache_bytes_ <= 4 * 1024 * 8 * 8  # (H - 1) caches of 1024 rows x 8 cols
+    # The cache holds the next step's landmarks (2 per block) x this step's landmark samples
+    # (at most 8 landmarks x 4 samples).
+    blocks = [b for layer in agent._layers[:-1] for b in layer.cache.blocks]
+    assert len(blocks) == 4 * 4 and all(b.shape[0] <= 2 and b.shape[1] <= 32 for b in blocks)
+    assert agent.cache_bytes_ == sum(lay.cache.nbytes for lay in agent._layers[:-1]) <= 16 * 2 * 32 * 8
 
 
 # ------------------------------------------------------------------------------- tabular

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from riskrl.agents._kernel_ridge import quad_terms
+from riskrl.agents._kernel_ridge import inverse_factor, quad_terms
 from riskrl.agents._kernels import StateKernel
 
 __all__ = ["Layer", "grow", "export_state", "restore_state", "LoadedGroup", "RegretTracker"]
@@ -40,15 +40,19 @@ class Layer:
         self.rows = np.zeros((8, d))  # scaled live next states
         self.R = 0
         self.R_old = 0
-        self.cache: np.ndarray | None = None
-        self.new_cols: list[tuple[int, np.ndarray]] = []  # written while streaming
+        self.cache: Any = None  # KernelCache of (centers of step h + 1) x (kept next states)
         self.s2 = np.zeros((A, 8))  # tracked unscaled variances, one row per action
         self.pending: list[tuple[int, np.ndarray, float]] = []  # updates for layer h - 1
         self.alpha = np.zeros(0)
         self.W_mu = np.zeros((0, A))
 
     def idx(self, g: int) -> np.ndarray:
-        return np.flatnonzero(self.gc[: self.n] == g)
+        """Indices of group g's centers (rebuilt once after each change of ``n``)."""
+        if getattr(self, "_idx_n", -1) != self.n:
+            gc = self.gc[: self.n]
+            self._idx = [np.flatnonzero(gc == k) for k in range(len(self.groups))]
+            self._idx_n = self.n
+        return self._idx[g]
 
     def add_center(self, xs: np.ndarray, raw: Any, a: int, g: int) -> None:
         n = self.n
@@ -124,9 +128,10 @@ class LoadedGroup:
 
     def __init__(self, terms: list):
         self._terms = terms
+        self._inverse = [(inverse_factor(F), c) for F, c in terms]
 
     def quad(self, Kc: np.ndarray, overwrite: bool = False) -> np.ndarray:
-        return quad_terms(self._terms, Kc, overwrite)
+        return quad_terms(self._inverse, Kc, overwrite)
 
     def terms(self) -> list:
         return self._terms

@@ -13,20 +13,24 @@ valid for episodes that terminate early with positive rewards).
 
 How it is fast and still exact (``resample="once"``): the m next states of every pair are
 drawn once and kept, so the kernel between the simulated next states of step h and the
-regression centers of step h + 1 never changes; it is cached (rows: next states, columns:
-centers) and each episode only appends m rows and one column per step. What does change every
-episode are the coefficients (the targets move with V_{h+1}), so the exact method must read
-the whole cache once per episode: one streamed product ``cache @ [alpha per action | update
-columns]`` gives mu for every action and, in the same pass, the rank-one change of the
-posterior variance at every cached next state caused by the new data point (the variance is
-tracked, never recomputed: see :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step
-is block-diagonal per action for the delta action kernel, each block a Cholesky factor grown by
-bordering (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached
-rows and n columns, plus O(H t^2 / A) for the solves.
+regression centers of step h + 1 never changes; it is cached, one block per action group of
+step h + 1 stored centers x next states (:mod:`riskrl.agents._kernel_cache`), and each
+episode only appends one row (the new center) and m columns (its next states) per step. What
+does change every episode are the coefficients (the targets move with V_{h+1}), so the exact
+method must read the whole cache once per episode: per block one streamed row-vector product
+``alpha_g @ block_g`` gives mu of the block's actions and, for the block that received the
+new data point, a second row in the same pass gives the rank-one change of the posterior
+variance at every cached next state (the variance is tracked, never recomputed: see
+:mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
+for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
+(O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
+states and n centers, plus O(H t^2 / A) for the solves. With ``n_jobs=2`` the products are
+split in two column halves on two threads (numpy releases the GIL in them).
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
-nothing can be cached, the kernel rows and the variances are recomputed in tiles from the
-block factors: O(H t^3 m / A) per episode.
+nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
+give mu (one product) and the variances (a triangular product with the block's inverse
+factor, BLAS trmm): O(H t^2 m) kernel values and O(H t m sum_g n_g^2) flops per episode.
 
 Randomness: ``SeedSequence(seed).spawn(3)`` gives the env's reset seed (first episode), the
 weak simulator's generator and the tie-breaking generator. Ties (equal Q, e.g. several
@@ -45,18 +49,23 @@ Neural Function Approximations. NeurIPS 2020, arXiv:2011.04622 (KOVI).
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
 from riskrl.agents._base import BaseAgent, History
+from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
 from riskrl.agents._kernel_layers import RegretTracker as _RegretTracker
 from riskrl.agents._kernel_layers import export_state, restore_state
 from riskrl.agents._kernel_layers import grow as _grow
-from riskrl.agents._kernel_ridge import ExactGroup, NystromGroup
+from riskrl.agents._kernel_ridge import ExactGroup, NystromGroup, quad_terms
 from riskrl.agents._kernels import (
     StateKernel,
     action_kernel_matrix,
@@ -126,14 +135,18 @@ class KernelOVI(BaseAgent):
         self._layers = [_Layer(d, raw_shape, raw_dtype, m, A,
                                [self._new_group() for _ in range(self._n_groups)])
                         for _ in range(H)]
-        # Caches (rows: next states of the centers of step h, cols: centers of step h + 1)
-        # grow by doubling up to these; past max_cache_gb they are dropped (streamed mode).
-        if self._solver() == "exact":
-            self._max_cols = n_episodes  # one center per step and episode
+        # Caches (per group of step h + 1: its centers x the kept next states of step h) grow
+        # by doubling up to these; past max_cache_gb they are dropped (streamed mode).
+        if self._solver() == "exact":  # one center per step and episode
+            per_group, per_layer = n_episodes, n_episodes
         else:
-            self._max_cols = self._n_groups * self._group_capacity()
+            per_group = self._group_capacity()
+            per_layer = self._n_groups * per_group
         self._cached = self._resample() == "once" and not self._finite
         self.cache_bytes_ = 0  # peak bytes held by the caches
+        if self._cached:
+            for layer in self._layers[:-1]:
+                layer.cache = KernelCache(self._n_groups, per_group, m * per_layer)
         ss = np.random.SeedSequence(self.seed)
         env_ss, sim_ss, tie_ss = ss.spawn(3)
         self._env_seed = int(env_ss.generate_state(1)[0])
@@ -202,9 +215,9 @@ class KernelOVI(BaseAgent):
             if is_center:
                 layer.add_center(xs, raw, a, g)
                 prev = layers[h - 1] if h else None
-                if prev is not None and prev.R and self._reserve(prev, prev.R, layer.n):
+                if prev is not None and self._reserve(prev, g, prev.R):
                     col = self._kernel(prev.rows[: prev.R], xs[None])[:, 0]
-                    prev.new_cols.append((layer.n - 1, col))
+                    prev.cache.add_center(g, col)
                 new.append(h)
         if self._resample() != "once":
             return  # every_episode: the backward pass draws the samples
@@ -233,32 +246,25 @@ class KernelOVI(BaseAgent):
                 continue
             nxt = layers[h + 1]
             Kx = self._kernel(rows, nxt.Xc[: nxt.n])
-            if self._reserve(layer, R1, nxt.n):
-                layer.cache[R0:R1, : nxt.n] = Kx
+            if self._reserve(layer, None, R1):
+                layer.cache.add_states([Kx[:, nxt.idx(g)] for g in range(self._n_groups)])
             layer.s2[:, R0:R1] = self._fresh_s2(nxt, Kx)
 
-    def _reserve(self, layer: _Layer, n_rows: int, n_cols: int) -> bool:
-        """Make ``layer.cache`` hold (n_rows, n_cols); False in streamed mode."""
+    def _reserve(self, layer: _Layer, g: int | None, n_states: int) -> bool:
+        """Make ``layer.cache`` hold one more center of group g (or none) and ``n_states``
+        kept next states; False in streamed mode (no cache, or over ``max_cache_gb``)."""
         if not self._cached:
             return False
-        old = layer.cache
-        if old is not None and old.shape[0] >= n_rows and old.shape[1] >= n_cols:
-            return True
-        r_old, c_old = (0, 0) if old is None else old.shape
-        rows = max(n_rows, min(max(2 * r_old, 1024), self._max_cols * self._m()))
-        cols = min(self._max_cols, max(n_cols, 2 * c_old, 64))
+        shapes, total = layer.cache.growth(g, n_states)
         held = sum(lay.cache.nbytes for lay in self._layers if lay.cache is not None)
-        if held - 8 * r_old * c_old + 8 * rows * cols > self.max_cache_gb * 1e9:
-            for lay in self._layers:  # over budget: recompute kernel rows from now on
-                lay.cache, lay.new_cols = None, []
+        held += total - layer.cache.nbytes
+        if held > self.max_cache_gb * 1e9:  # over budget: recompute kernel rows from now on
+            for lay in self._layers:
+                lay.cache = None
             self._cached = False
             return False
-        new = np.empty((rows, cols))
-        if old is not None:  # (unwritten entries are copied too: harmless, overwritten later)
-            R = min(layer.R, r_old)
-            new[:R, :c_old] = old[:R]
-        layer.cache = new
-        self.cache_bytes_ = max(self.cache_bytes_, held - 8 * r_old * c_old + new.nbytes)
+        layer.cache.reserve(shapes)
+        self.cache_bytes_ = max(self.cache_bytes_, held)
         return True
 
     @staticmethod
@@ -315,7 +321,9 @@ class KernelOVI(BaseAgent):
             V_states = self._q_matrix(h + 1, self._scale(states)).max(axis=0)
             return V_states[layer.rows[:R, 0].astype(np.intp)]
         Xn = nxt.Xc[:nn]
-        if once:
+        if once and layer.cache is not None:
+            mu, s2 = self._cached_mu_s2(layer, nxt)
+        elif once:  # streamed: the kernel rows are recomputed, the variances still tracked
             KA = self.action_kernel_
             cols, targets = [nxt.W_mu], []
             for g, v, coef in nxt.pending:
@@ -326,20 +334,8 @@ class KernelOVI(BaseAgent):
                     cols.append(col[:, None])
                     targets.append((a, coef))
             W = np.hstack(cols) if len(cols) > 1 else nxt.W_mu
-            if layer.cache is not None:
-                cache, new_cols = layer.cache, layer.new_cols
-
-                def block(s: int, e: int) -> np.ndarray:
-                    for j, col in new_cols:  # new columns, written where the stream reads
-                        if s < len(col):
-                            cache[s:min(e, len(col)), j] = col[s:e]
-                    return cache[s:e, :nn]
-
-                out = stream_matmul(R, block, W)
-                layer.new_cols = []
-            else:
-                rows = layer.rows
-                out = stream_matmul(R, lambda s, e: self._kernel(rows[s:e], Xn), W)
+            rows = layer.rows
+            out = stream_matmul(R, lambda s, e: self._kernel(rows[s:e], Xn), W)
             out = np.ascontiguousarray(out.T)  # (A + updates, R): fast reductions over actions
             R0 = layer.R_old
             for j, (a, coef) in enumerate(targets):
@@ -349,20 +345,7 @@ class KernelOVI(BaseAgent):
                 layer.s2[a, :R0] += c
             mu, s2 = out[:A], layer.s2[:, :R]
         elif self._delta:  # every_episode, block-diagonal: one kernel block per action
-            mu = np.zeros((A, R))
-            s2 = np.ones((A, R))
-            step = 2048
-            for g, group in enumerate(nxt.groups):
-                idx = nxt.idx(g)
-                if not len(idx):
-                    continue
-                Xg, alpha_g = Xn[idx], nxt.alpha[idx]
-                work = np.empty((min(step, R), len(idx)))
-                for s in range(0, R, step):
-                    e = min(s + step, R)
-                    Kg = self._kernel(layer.rows[s:e], Xg, out=work[: e - s])
-                    mu[g, s:e] = Kg @ alpha_g
-                    s2[g, s:e] -= group.quad(Kg, overwrite=True)
+            mu, s2 = self._fresh_mu_s2(layer.rows[:R], nxt)
         else:
             mu = np.empty((A, R))
             s2 = np.empty((A, R))
@@ -372,7 +355,69 @@ class KernelOVI(BaseAgent):
                 Kx = self._kernel(layer.rows[s:e], Xn)
                 mu[:, s:e] = (Kx @ nxt.W_mu).T
                 s2[:, s:e] = self._fresh_s2(nxt, Kx)
-        return self._q_from(h + 1, mu, s2).max(axis=0)
+        q = np.maximum(s2, 0.0)  # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
+        q /= self.lam_
+        np.sqrt(q, out=q)
+        q *= self.beta
+        q += mu
+        return np.clip(q.max(axis=0), self.clip_[0, h + 1], self.clip_[1, h + 1])
+
+    def _cached_mu_s2(self, layer: _Layer, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
+        """mu (A, R) at the kept next states from the cache, one streamed pass per group, and
+        the tracked variances updated by the rank-one terms of step h + 1's new centers."""
+        KA, A, R, R0 = self.action_kernel_, self.n_actions_, layer.R, layer.R_old
+        updates: dict[int, list] = {}
+        for g, v, coef in nxt.pending:
+            updates.setdefault(g, []).append((v, coef))
+        mu = np.zeros((A, R))
+        for g, acts in enumerate(self._group_actions):
+            if layer.cache.n[g] == 0:
+                continue
+            idx = nxt.idx(g)
+            W, targets = [nxt.alpha[idx][None] if self._delta else nxt.W_mu[idx].T], []
+            for v, coef in updates.get(g, ()):
+                for a in acts:
+                    W.append((v if self._delta else v * KA[a, nxt.ac[idx]])[None])
+                    targets.append((a, coef))
+            out = layer.cache.products(g, np.vstack(W) if len(W) > 1 else W[0], self._pool)
+            mu[acts] = out[: len(acts)]
+            for j, (a, coef) in enumerate(targets):
+                c = out[len(acts) + j, :R0]
+                c *= c
+                c *= coef
+                layer.s2[a, :R0] += c
+        return mu, layer.s2[:, :R]
+
+    def _fresh_mu_s2(self, rows: np.ndarray, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
+        """mu and the unscaled variances (A, R) at fresh rows, per action block (delta kernel):
+        tiles of rows x the block's centers, each kernel tile used for mu and then overwritten
+        by the triangular product of the variance; tiles run on the thread pool (disjoint
+        outputs, same numbers for any number of threads)."""
+        A, R, step = self.n_actions_, len(rows), 2048
+        mu, s2 = np.zeros((A, R)), np.ones((A, R))
+        blocks = []
+        for g, group in enumerate(nxt.groups):
+            idx = nxt.idx(g)
+            if len(idx):  # (inverse factors computed here, before any thread reads them)
+                blocks.append((g, nxt.Xc[idx], nxt.alpha[idx], group.inverse_terms()))
+        tasks = [(blk, s, min(s + step, R)) for blk in blocks for s in range(0, R, step)]
+
+        def tile(task: tuple) -> None:
+            (g, Xg, alpha_g, inv), s, e = task
+            size = (e - s) * len(Xg)
+            buf = getattr(self._tls, "buf", None)
+            if buf is None or buf.size < size:
+                buf = self._tls.buf = np.empty(max(size, step * len(Xg)))
+            Kg = self._kernel(rows[s:e], Xg, out=buf[:size].reshape(e - s, len(Xg)))
+            np.matmul(Kg, alpha_g, out=mu[g, s:e])
+            s2[g, s:e] -= quad_terms(inv, Kg, overwrite=True)
+
+        if self._pool is None:
+            for task in tasks:
+                tile(task)
+        else:
+            list(self._pool.map(tile, tasks))
+        return mu, s2
 
     # --- acting -------------------------------------------------------------------------------
     def q_values(self, observations: Any, step: int) -> np.ndarray:
@@ -446,8 +491,19 @@ class KernelOVI(BaseAgent):
         """
         self._validate_params()
         self._validate_n_episodes(n_episodes)
-        with blas_threads(1):
-            return self._learn(int(n_episodes), progress, callback)
+        n_jobs = self._n_threads()
+        with blas_threads(1), ThreadPoolExecutor(n_jobs) if n_jobs > 1 else nullcontext() as pool:
+            self._pool, self._tls = pool, threading.local()  # (tls: per-thread work arrays)
+            try:
+                return self._learn(int(n_episodes), progress, callback)
+            finally:
+                self._pool = self._tls = None
+
+    def _n_threads(self) -> int:
+        n_jobs = getattr(self, "n_jobs", None)
+        if n_jobs is None:
+            return 1
+        return max(1, os.cpu_count() or 1) if n_jobs == -1 else int(n_jobs)
 
     def _learn(self, n_episodes: int, progress: bool, callback: Any) -> History:
         self._setup(n_episodes)

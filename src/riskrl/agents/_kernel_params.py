@@ -75,6 +75,7 @@ KERNEL_CONSTRAINTS: dict[str, list] = {
     "nu": [Options((0.5, 1.5, 2.5))],
     "action_kernel": [StrOptions({"delta"}), SquareMatrix()],
     "max_cache_gb": [Interval(Real, 0, None, closed="left")],
+    "n_jobs": [Interval(Integral, 1, None, closed="left"), Options((-1,)), NoneOk],
     "seed": [Interval(Integral, 0, None, closed="left"), NoneOk],
 }
 """Constraints of the parameters RA-UCB and KOVI share."""

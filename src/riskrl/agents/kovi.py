@@ -44,6 +44,10 @@ class KOVI(KernelOVI):
     nu : {0.5, 1.5, 2.5}, default=2.5
     action_kernel : "delta" or ndarray of shape (A, A), default="delta"
     max_cache_gb : float >= 0, default=8.0
+    n_jobs : int >= 1, -1 or None, default=None
+        Threads for the streamed kernel products and the every-episode tiles (None: 1;
+        -1: every core). The work is split at fixed column boundaries, so the numbers do
+        not depend on it; one BLAS thread per worker.
     seed : int >= 0 or None, default=0
 
     Attributes
@@ -71,6 +75,7 @@ class KOVI(KernelOVI):
         nu: float = 2.5,
         action_kernel: str | Any = "delta",
         max_cache_gb: float = 8.0,
+        n_jobs: int | None = None,
         seed: int | None = 0,
     ):
         self.env = env
@@ -81,6 +86,7 @@ class KOVI(KernelOVI):
         self.nu = nu
         self.action_kernel = action_kernel
         self.max_cache_gb = max_cache_gb
+        self.n_jobs = n_jobs
         self.seed = seed
 
     def _validate_params(self) -> None:

@@ -34,8 +34,9 @@ Costs per episode t (H steps, m samples, A actions, n ~ t centers per step, delt
   O(H t^2 / A) for the block solves and O(H m t^2 / A) for the new rows; memory
   8 H T^2 m bytes for the cache (else it is recomputed on the fly, compute bound; see
   ``max_cache_gb``).
-- ``"every_episode"``, exact: O(H t^2 m) kernel evaluations and O(H t^3 m / A) for the
-  variances (triangular solves per action block); memory O(t m) per tile.
+- ``"every_episode"``, exact: O(H t^2 m) kernel evaluations and O(H t m sum_g n_g^2) for the
+  variances (triangular products with each action block's inverse factor, n_g centers in
+  block g: O(H t^3 m / A) when the actions are balanced); memory O(t m) per tile.
 - ``solver="nystrom"``: landmarks U (at most ``n_landmarks`` per step, split evenly across the
   action blocks) are chosen online among the data by a novelty test; the simulator is queried
   at the landmarks, whose targets are interpolated to the data (subset of regressors)::
@@ -115,6 +116,10 @@ class RAUCB(KernelOVI):
     max_cache_gb : float >= 0, default=8.0
         Largest kernel cache (``resample="once"``); above it the kernel rows are recomputed
         every episode (same numbers, compute bound).
+    n_jobs : int >= 1, -1 or None, default=None
+        Threads for the streamed kernel products and the every-episode tiles (None: 1;
+        -1: every core). The work is split at fixed column boundaries, so the numbers do
+        not depend on it; one BLAS thread per worker.
     allow_noncoherent : bool, default=False
         Accept a non-coherent measure (VaR, entropic, mean-variance): outside the theory.
     seed : int >= 0 or None, default=0
@@ -195,6 +200,7 @@ class RAUCB(KernelOVI):
         n_landmarks: int = 256,
         landmark_tol: float = 0.05,
         max_cache_gb: float = 8.0,
+        n_jobs: int | None = None,
         allow_noncoherent: bool = False,
         seed: int | None = 0,
     ):
@@ -212,6 +218,7 @@ class RAUCB(KernelOVI):
         self.n_landmarks = n_landmarks
         self.landmark_tol = landmark_tol
         self.max_cache_gb = max_cache_gb
+        self.n_jobs = n_jobs
         self.allow_noncoherent = allow_noncoherent
         self.seed = seed
 
