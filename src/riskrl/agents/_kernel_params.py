@@ -34,17 +34,23 @@ class RiskConstraint:
         return "a riskrl.risk measure (e.g. CVaR(0.1)) or its string form (e.g. 'cvar:0.1')"
 
 
+def _float_array(value: Any) -> np.ndarray | None:
+    """``value`` as a float64 array if it is an array-like of numbers (not a scalar)."""
+    if isinstance(value, str | bytes | dict) or np.isscalar(value):
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
 class PositiveFloats:
     """A non-empty 1-D sequence of positive finite floats (one per state dimension)."""
 
     def is_satisfied_by(self, value: Any) -> bool:
-        if isinstance(value, str | bytes | dict) or np.isscalar(value):
-            return False
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            return False
-        return arr.ndim == 1 and arr.size > 0 and bool(np.all(np.isfinite(arr) & (arr > 0)))
+        arr = _float_array(value)
+        return (arr is not None and arr.ndim == 1 and arr.size > 0
+                and bool(np.all(np.isfinite(arr) & (arr > 0))))
 
     def __str__(self) -> str:
         return "a sequence of positive floats (one per observation dimension)"
@@ -54,13 +60,9 @@ class SquareMatrix:
     """A square 2-D array-like of finite floats (checked for PSD against the env later)."""
 
     def is_satisfied_by(self, value: Any) -> bool:
-        if isinstance(value, str | bytes | dict) or np.isscalar(value):
-            return False
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            return False
-        return arr.ndim == 2 and arr.shape[0] == arr.shape[1] and bool(np.isfinite(arr).all())
+        arr = _float_array(value)
+        return (arr is not None and arr.ndim == 2 and arr.shape[0] == arr.shape[1]
+                and bool(np.isfinite(arr).all()))
 
     def __str__(self) -> str:
         return "an (A, A) positive semi-definite matrix"

@@ -203,20 +203,13 @@ def _n_cells(emb: Any) -> int:
 
 
 @dataclass(frozen=True)
-class VisitCountEmbedding(TrajectoryEmbedding):
-    """phi(xi)[c] = number of steps of xi in cell c (additive; RA-PbRL Remark 3.2).
-
-    Cells are (s, a) pairs (``over="state_action"``) or states (``over="state"``), and with
-    ``per_step=True`` also indexed by the step (dimension H·S·A: then <w, phi> is any per-step
-    reward R[h, s, a]). The statistic is the count vector so far.
-    """
+class _CellEmbedding(TrajectoryEmbedding):
+    """An embedding with one entry per cell (see ``_cells``), whose statistic is the
+    embedding itself; subclasses add ``over`` and ``per_step`` fields and ``update``."""
 
     n_states: int
     n_actions: int
     horizon: int
-    over: str = "state_action"
-    per_step: bool = False
-    is_additive = True
 
     @property
     def dim(self) -> int:
@@ -225,6 +218,20 @@ class VisitCountEmbedding(TrajectoryEmbedding):
     @property
     def stat_dim(self) -> int:
         return _n_cells(self)
+
+
+@dataclass(frozen=True)
+class VisitCountEmbedding(_CellEmbedding):
+    """phi(xi)[c] = number of steps of xi in cell c (additive; RA-PbRL Remark 3.2).
+
+    Cells are (s, a) pairs (``over="state_action"``) or states (``over="state"``), and with
+    ``per_step=True`` also indexed by the step (dimension H·S·A: then <w, phi> is any per-step
+    reward R[h, s, a]). The statistic is the count vector so far.
+    """
+
+    over: str = "state_action"
+    per_step: bool = False
+    is_additive = True
 
     @property
     def stat_bound(self) -> int:
@@ -237,28 +244,17 @@ class VisitCountEmbedding(TrajectoryEmbedding):
 
 
 @dataclass(frozen=True)
-class CappedVisitEmbedding(TrajectoryEmbedding):
+class CappedVisitEmbedding(_CellEmbedding):
     """phi(xi)[c] = min(visits of cell c, cap): non-additive (cap = 1: "ever visited c").
 
     The statistic is the capped count vector so far, which is sufficient: capping commutes
     with adding the future visits.
     """
 
-    n_states: int
-    n_actions: int
-    horizon: int
     cap: int = 1
     over: str = "state_action"
     per_step: bool = False
     is_additive = False
-
-    @property
-    def dim(self) -> int:
-        return _n_cells(self)
-
-    @property
-    def stat_dim(self) -> int:
-        return _n_cells(self)
 
     @property
     def stat_bound(self) -> int:
