@@ -38,8 +38,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.linalg.blas import dtrmm
 from scipy.linalg.lapack import dtrtri, dtrtrs
+
+from riskrl.agents._blas import trmm_right_transposed
 
 __all__ = ["ExactGroup", "NystromGroup", "Update", "quad_terms"]
 
@@ -313,16 +314,16 @@ def inverse_factor(F: np.ndarray) -> np.ndarray:
 def quad_terms(inv_terms: list[tuple[np.ndarray, float]], Kc: np.ndarray,
                overwrite: bool = False) -> np.ndarray:
     """Row-wise ``sum_i c_i ||F_i^-1 k||^2`` over the rows k of ``Kc``, given the inverse
-    lower factors F_i^-1: a triangular matrix product (BLAS trmm). Measured here for 60-600
-    centers and 2048 rows, trmm runs at 42-62 GFLOP/s on one core against 13-23 for the
-    triangular solve with F_i and 17-38 for dense products over row blocks of F_i^-1 (scipy's
-    BLAS wrappers hold the GIL, so this runs on the calling thread). With ``overwrite`` the
-    last product runs in place in a C-contiguous ``Kc``."""
+    lower factors F_i^-1: a triangular matrix product (BLAS trmm, GIL released: see
+    :mod:`riskrl.agents._blas`). Measured here for 60-600 centers and 2048 rows, trmm runs at
+    42-62 GFLOP/s on one core against 13-23 for the triangular solve with F_i and 17-38 for
+    dense products over row blocks of F_i^-1. With ``overwrite`` the last product runs in
+    place in a C-contiguous ``Kc``."""
     out = np.zeros(Kc.shape[0])
     if Kc.shape[0] == 0:
         return out
     for i, (Finv, c) in enumerate(inv_terms):
         last = overwrite and i == len(inv_terms) - 1 and Kc.flags.c_contiguous
-        Z = dtrmm(1.0, Finv, Kc.T, side=0, lower=1, overwrite_b=int(last))
+        Z = trmm_right_transposed(Finv, Kc if last else np.array(Kc, order="C"))
         out += c * np.einsum("ij,ij->j", Z, Z)
     return out
