@@ -20,7 +20,7 @@ Sections (each runs in its own process, so its peak RSS is its own)::
     exact_once_2threads  the same with n_jobs=2 (the cache products split over both cores);
                    its floor uses the best bandwidth of both cores reading together;
                    prints ``floor_ratio_2threads: <wall / floor>``
-    every_episode  T = 1000, resample="every_episode"
+    every_episode  T = 1000, resample="every_episode", n_jobs=2 (tiles on both cores)
     nystrom        T = 1000 (returns compared with exact_once's) and T = 10000
 
 Usage::
@@ -166,8 +166,9 @@ def run_exact_once(T: int = 1000, n_jobs: int = 1) -> dict:
 
 def run_every_episode(T: int | None = None) -> dict:
     T = int(os.environ.get("RAUCB_EVERY_EPISODE_T", 1000)) if T is None else T
-    agent, res = _train(T, resample="every_episode")
-    return {**res, "eval_return": evaluate(agent)}
+    n_jobs = int(os.environ.get("RAUCB_EVERY_EPISODE_JOBS", 2))
+    agent, res = _train(T, resample="every_episode", n_jobs=n_jobs)
+    return {**res, "n_jobs": n_jobs, "eval_return": evaluate(agent)}
 
 
 def run_nystrom(T_cmp: int = 1000, T_long: int = 10000) -> dict:
@@ -206,6 +207,8 @@ def main() -> None:
     parser.add_argument("--json", help="write all results to this JSON file")
     parser.add_argument("--every-episode-T", type=int, default=1000,
                         help="T of the every_episode section (default 1000)")
+    parser.add_argument("--every-episode-jobs", type=int, default=2,
+                        help="n_jobs of the every_episode section (default 2: both cores)")
     args = parser.parse_args()
     if args.section:
         _child(args.section, args.out)
@@ -213,7 +216,8 @@ def main() -> None:
     todo = ["reference"] if args.quick else (args.only or list(SECTIONS))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "RAUCB_EVERY_EPISODE_T": str(args.every_episode_T)}
+        env = {**os.environ, "RAUCB_EVERY_EPISODE_T": str(args.every_episode_T),
+               "RAUCB_EVERY_EPISODE_JOBS": str(args.every_episode_jobs)}
         for section in todo:
             out = Path(tmp) / f"{section}.json"
             subprocess.run([sys.executable, __file__, "--section", section, "--out", str(out)],

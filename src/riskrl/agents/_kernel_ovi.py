@@ -182,7 +182,7 @@ class KernelOVI(BaseAgent):
             idx = nxt.idx(g)
             for a in self._group_actions[g]:
                 Kc = Kx[:, idx] if self._delta else Kx[:, idx] * KA[a, nxt.ac[idx]]
-                s2[a] = KA[a, a] - group.quad(Kc)
+                s2[a] = KA[a, a] - group.quad(Kc, overwrite=True)  # Kc is a fresh copy
         return s2
 
     def _q_from(self, h: int, mu: np.ndarray, s2: np.ndarray) -> np.ndarray:
