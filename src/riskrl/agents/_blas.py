@@ -55,9 +55,16 @@ def _cblas_dtrmm() -> Any:
 
 def _call(fn: Any, Finv: np.ndarray, K: np.ndarray) -> None:
     N, n = K.shape
-    # Row-major view: Finv (Fortran, lower) is Finv^T (C, upper); K := K @ Finv^T.
+    # Row-major view: Finv (column-major, lower, leading dimension lda) is Finv^T (row-major,
+    # upper); K := K @ Finv^T.
+    lda = max(1, Finv.strides[1] // 8) if n > 1 else 1
     fn(_ROW_MAJOR, _RIGHT, _UPPER, _NO_TRANS, _NON_UNIT, N, n, 1.0,
-       Finv.ctypes.data, n, K.ctypes.data, n)
+       Finv.ctypes.data, lda, K.ctypes.data, n)
+
+
+def _column_major(F: np.ndarray) -> bool:
+    """Column-major with unit row stride (a Fortran array or a leading block of one)."""
+    return F.dtype == np.float64 and F.strides[0] == 8 and F.strides[1] >= 8 * F.shape[0]
 
 
 def _self_check(fn: Any) -> bool:
@@ -80,12 +87,13 @@ def trmm_right_transposed(Finv: np.ndarray, K: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    Finv : ndarray of shape (n, n), Fortran-ordered, lower triangular
+    Finv : ndarray of shape (n, n), lower triangular, column-major (Fortran-ordered, or a
+        leading block of a Fortran-ordered buffer)
     K : ndarray of shape (N, n), C-contiguous float64 (overwritten)
     """
     fn = _cblas_dtrmm()
-    if fn is None or not (K.flags.c_contiguous and Finv.flags.f_contiguous):
-        return _scipy_dtrmm(1.0, Finv, K.T, side=0, lower=1, overwrite_b=1)
+    if fn is None or not (K.flags.c_contiguous and _column_major(Finv)):
+        return _scipy_dtrmm(1.0, np.asfortranarray(Finv), K.T, side=0, lower=1, overwrite_b=1)
     if K.size:
         _call(fn, Finv, K)
     return K.T

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from riskrl.agents._kernel_ridge import inverse_factor, quad_terms
+from riskrl.agents._kernel_ridge import quad_terms
 from riskrl.agents._kernels import StateKernel
 
 __all__ = ["Layer", "grow", "export_state", "restore_state", "LoadedGroup", "RegretTracker"]
@@ -72,10 +72,10 @@ def export_state(agent: Any) -> None:
         cg.append(layer.gc[:n])
         cl.append(np.full(n, h))
         al.append(layer.alpha)
-        for g, group in enumerate(layer.groups):
-            for F, coef in group.terms():
-                fac.append(np.asarray(F).ravel())
-                meta.append([h, g, F.shape[0], coef])
+        for g, group in enumerate(layer.groups):  # the inverse factors F_i^-1 of quad_terms
+            for Finv, coef in group.inverse_terms_export():
+                fac.append(Finv.ravel(order="F"))
+                meta.append([h, g, Finv.shape[0], coef])
     d = agent._raw[2]
     agent.centers_ = np.concatenate(c) if c else np.zeros((0, d))
     agent.center_actions_ = np.concatenate(ca)
@@ -102,11 +102,12 @@ def restore_state(agent: Any) -> None:
     agent._n_groups = A if agent._delta else 1
     agent._group_of = np.arange(A) if agent._delta else np.zeros(A, dtype=np.intp)
     agent._group_actions = [np.flatnonzero(agent._group_of == g) for g in range(agent._n_groups)]
-    terms: dict[tuple[int, int], list] = {}
+    terms: dict[tuple[int, int], list] = {}  # inverse factors F_i^-1 per (step, group)
     offset = 0
     for h, g, size, coef in agent.factor_meta_:
         k = int(size) ** 2
-        F = np.asfortranarray(agent.factors_[offset: offset + k].reshape(int(size), int(size)))
+        F = np.asfortranarray(agent.factors_[offset: offset + k].reshape(int(size), int(size),
+                                                                       order="F"))
         terms.setdefault((int(h), int(g)), []).append((F, float(coef)))
         offset += k
     agent._layers = []
@@ -124,17 +125,19 @@ def restore_state(agent: Any) -> None:
 
 
 class LoadedGroup:
-    """The prediction part of a group, rebuilt from saved factors."""
+    """The prediction part of a group, rebuilt from its saved inverse factors."""
 
-    def __init__(self, terms: list):
-        self._terms = terms
-        self._inverse = [(inverse_factor(F), c) for F, c in terms]
+    def __init__(self, inverse_terms: list):
+        self._inverse = inverse_terms
 
     def quad(self, Kc: np.ndarray, overwrite: bool = False) -> np.ndarray:
         return quad_terms(self._inverse, Kc, overwrite)
 
-    def terms(self) -> list:
-        return self._terms
+    def inverse_terms(self) -> list:
+        return self._inverse
+
+    def inverse_terms_export(self) -> list:
+        return self._inverse
 
 
 class RegretTracker:

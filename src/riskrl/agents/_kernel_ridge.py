@@ -79,56 +79,51 @@ def _grow_rows(buf: np.ndarray, n: int) -> np.ndarray:
 
 
 class _Cholesky:
-    """Lower Cholesky factor of an SPD matrix grown one row/column at a time (bordering).
+    """Lower Cholesky factor L of an SPD matrix grown one row/column at a time (bordering),
+    kept as its inverse L^-1 in a Fortran-ordered buffer with spare capacity.
 
-    The factor is kept as one Fortran-ordered array (what LAPACK's trtrs reads without a
-    copy); bordering copies it once into the next size, O(n^2) like the border itself.
+    Bordering ``A' = [[A, b], [b^T, c]]``: with ``l = L^-1 b``, ``w = A^-1 b = L^-T l`` and
+    ``d = sqrt(c - l.l)``, ``L'^-1 = [[L^-1, 0], [-w^T / d, 1 / d]]`` (the new row costs nothing
+    beyond w, which the variance update needs anyway). Solves are products with L^-1: no
+    factor is copied when the matrix grows, and every product reads the buffer in place.
     """
 
     def __init__(self):
-        self.F = np.zeros((0, 0), order="F")
-        self.Finv = np.zeros((0, 0), order="F")  # L^-1, bordered alongside L
+        self._buf = np.zeros((0, 0), order="F")
         self.n = 0
 
+    @property
+    def Finv(self) -> np.ndarray:
+        """L^-1 (n, n), a Fortran-ordered view of the buffer (leading dimension = capacity)."""
+        return self._buf[: self.n, : self.n]
+
     def factor(self) -> np.ndarray:
-        """The current factor, Fortran-ordered (n, n)."""
-        return self.F
+        """L itself (a fresh Fortran-ordered array; for export and checks only)."""
+        return inverse_factor(np.asfortranarray(self.Finv))
 
     def solve_lower(self, b: np.ndarray) -> np.ndarray:
         """L^-1 b."""
-        if self.n == 0:
-            return np.zeros_like(b)
-        return solve_triangular(self.F, b, lower=True, check_finite=False)
+        return self.Finv @ b
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """A^-1 b = L^-T L^-1 b."""
-        if self.n == 0:
-            return np.zeros_like(b)
-        z = solve_triangular(self.F, b, lower=True, check_finite=False)
-        return solve_triangular(self.F, z, lower=True, trans="T", check_finite=False)
+        Finv = self.Finv
+        return Finv.T @ (Finv @ b)
 
     def border(self, b: np.ndarray, c: float) -> tuple[np.ndarray, float]:
         """Append the column ``b`` and diagonal ``c``; return ``(A^-1 b, Schur complement)``."""
         n = self.n
-        if n:
-            l_vec = solve_triangular(self.F, b, lower=True, check_finite=False)
-            w = solve_triangular(self.F, l_vec, lower=True, trans="T", check_finite=False)
-        else:
-            l_vec = w = np.zeros(0)
+        Finv = self.Finv
+        l_vec = Finv @ b
+        w = Finv.T @ l_vec
         schur = float(c - l_vec @ l_vec)
-        new = np.empty((n + 1, n + 1), order="F")
-        new[:n, :n] = self.F
-        new[:n, n] = 0.0
-        new[n, :n] = l_vec
         d = np.sqrt(max(schur, 1e-300))
-        new[n, n] = d
-        # [[L, 0], [l^T, d]]^-1 = [[L^-1, 0], [-l^T L^-1 / d, 1 / d]]
-        inv = np.empty((n + 1, n + 1), order="F")
-        inv[:n, :n] = self.Finv
-        inv[:n, n] = 0.0
-        inv[n, :n] = (l_vec @ self.Finv) / -d
-        inv[n, n] = 1.0 / d
-        self.F, self.Finv = new, inv
+        if n >= self._buf.shape[0]:
+            new = np.zeros((max(16, 2 * n),) * 2, order="F")
+            new[:n, :n] = Finv
+            self._buf = new
+        self._buf[n, :n] = w / -d
+        self._buf[n, n] = 1.0 / d
         self.n = n + 1
         return w, schur
 
@@ -169,6 +164,10 @@ class ExactGroup:
     def terms(self) -> list[tuple[np.ndarray, float]]:
         """q(k_c) = sum_i c_i ||F_i^-1 k_c||^2: here [(chol(K + lam I), 1)]."""
         return [(self.chol.factor(), 1.0)] if self.n_centers else []
+
+    def inverse_terms_export(self) -> list[tuple[np.ndarray, float]]:
+        """:meth:`inverse_terms` as contiguous arrays (what ``save`` writes)."""
+        return [(np.asfortranarray(F), c) for F, c in self.inverse_terms()]
 
     def inverse_terms(self) -> list[tuple[np.ndarray, float]]:
         """As :meth:`terms` with the inverse factors F_i^-1."""
@@ -295,6 +294,10 @@ class NystromGroup:
         if self._B_inv is None:
             self._B_inv = inverse_factor(self._b_factor())
         return [(self.K.Finv, 1.0), (self._B_inv, -self.lam)]
+
+    def inverse_terms_export(self) -> list[tuple[np.ndarray, float]]:
+        """:meth:`inverse_terms` as contiguous arrays (what ``save`` writes)."""
+        return [(np.asfortranarray(F), c) for F, c in self.inverse_terms()]
 
     def quad(self, Kc: np.ndarray, overwrite: bool = False) -> np.ndarray:
         """q(k_c) = k_c^T K_UU^-1 k_c - lam k_c^T B^-1 k_c for each row of ``Kc``."""
