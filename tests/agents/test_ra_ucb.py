@@ -115,8 +115,9 @@ def test_cache_dropped_mid_run_equals_cached():
 
 @pytest.mark.parametrize("resample", ["once", "every_episode"])
 def test_two_threads_give_the_same_numbers(resample, monkeypatch):
-    """n_jobs=2 splits the streamed products and the fresh tiles at fixed boundaries: the
-    actions and the Q values are bit for bit those of one thread."""
+    """n_jobs=2 splits the streamed products and the fresh tiles: the same actions, Q values
+    equal to 1e-12 (the two-row products round differently on threads: gemv vs gemm) and
+    bit for bit between two runs with n_jobs=2."""
     from riskrl.agents import _kernel_cache
 
     monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
@@ -128,8 +129,12 @@ def test_two_threads_give_the_same_numbers(resample, monkeypatch):
     h2 = two.learn(60)
     assert max(lay.R for lay in two._layers) > 2048  # more than one tile per block
     np.testing.assert_array_equal(h1.extra["actions"], h2.extra["actions"])
+    again = RAUCB(SyntheticMDP(horizon=4), n_jobs=2, **kw)
+    again.learn(60)
     for h in range(4):
-        np.testing.assert_array_equal(one.q_values(PROBES, h), two.q_values(PROBES, h))
+        np.testing.assert_allclose(one.q_values(PROBES, h), two.q_values(PROBES, h),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(again.q_values(PROBES, h), two.q_values(PROBES, h))
 
 
 def test_trained_agent_can_be_deep_copied():

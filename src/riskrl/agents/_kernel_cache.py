@@ -108,13 +108,13 @@ class KernelCache:
     def products(self, g: int, W: np.ndarray, pool: Any = None) -> np.ndarray:
         """``W @ block_g`` for W of shape (k, n_g): shape (k, R).
 
-        Every output row is a row-vector product (gemv) that streams the block at bandwidth
-        speed; for k > 1 on one thread, over column chunks of the block that stay in cache
-        between the k rows. With a thread pool, one output row per thread (two threads reading
-        the same block together reach 16 GB/s here, against 9 for any single-threaded form),
-        or for k = 1 the two column halves. Chunks and halves start at multiples of 64
-        columns, which keeps the arithmetic of every entry the same: the numbers do not
-        depend on the number of threads.
+        For k = 1 a row-vector product (gemv) that streams the block at bandwidth speed; for
+        k > 1 on one thread, small products over column chunks of about 2 MiB (8-9 GB/s
+        here). With a thread pool, one output row per thread as a gemv over the whole block
+        (two threads reading the same block together reach 15-16 GB/s here), or for k = 1
+        the two column halves (split at a multiple of 64 columns: the same arithmetic per
+        entry). The k > 1 forms round differently (gemm vs gemv), so results with and without
+        a pool agree to about 1e-15 relative, and bit for bit for a given ``n_jobs``.
         """
         block = self.blocks[g][: self.n[g], : self.R]
         k, R = W.shape[0], self.R
@@ -122,12 +122,10 @@ class KernelCache:
         if pool is None or R < SPLIT_MIN_STATES:
             if k == 1:
                 np.matmul(W[0], block, out=out[0])
-            else:
-                step = max(128, ((1 << 19) // max(8 * block.shape[0], 1)) // 64 * 64)
+            else:  # column chunks of about 2 MiB (few calls; a small dgemm each)
+                step = max(256, (1 << 21) // max(8 * block.shape[0], 1))
                 for s in range(0, R, step):
-                    chunk = block[:, s:s + step]
-                    for j in range(k):
-                        np.matmul(W[j], chunk, out=out[j, s:s + step])
+                    np.matmul(W, block[:, s:s + step], out=out[:, s:s + step])
         elif k == 1:
             half = (R // 2) // 64 * 64
             list(pool.map(lambda se: np.matmul(W[0], block[:, se[0]:se[1]],

@@ -46,8 +46,8 @@ class KOVI(KernelOVI):
     max_cache_gb : float >= 0, default=8.0
     n_jobs : int >= 1, -1 or None, default=None
         Threads for the streamed kernel products and the every-episode tiles (None: 1;
-        -1: every core). The work is split at fixed column boundaries, so the numbers do
-        not depend on it; one BLAS thread per worker.
+        -1: every core), one BLAS thread each. Results agree across ``n_jobs`` to about
+        1e-15 relative (same actions in the tests) and bit for bit for a given ``n_jobs``.
     seed : int >= 0 or None, default=0
 
     Attributes
