@@ -96,6 +96,15 @@ class ActsBeforeLearn(Good):
         return 0
 
 
+class NeedsTeacher(Good):
+    """Learns only from a teacher, as the preference learners do: learn(n, teacher)."""
+
+    def learn(self, n_episodes, teacher, progress=False):
+        if teacher != ("teacher", self.seed):
+            raise AssertionError(f"unexpected teacher {teacher!r}")
+        return super().learn(n_episodes, progress)
+
+
 def _make(cls):
     return lambda env, seed: cls(env, seed=seed)
 
@@ -134,3 +143,18 @@ def test_probe_points_cover_steps():
 def test_unknown_check_name():
     with pytest.raises(ValueError, match="Did you mean 'save_load'"):
         check_agent(_make(Good), SyntheticMDP(horizon=3), checks=["save_lod"])
+
+
+def test_make_teacher_is_passed_to_every_learn():
+    seen = []
+
+    def make_teacher(agent):
+        seen.append(agent)
+        return ("teacher", agent.seed)
+
+    check_agent(_make(NeedsTeacher), SyntheticMDP(horizon=3), make_teacher=make_teacher)
+    # one learn per invalid parameter value, then a and b (the same seed) and c.
+    assert len(seen) > 3 and all(isinstance(a, NeedsTeacher) for a in seen)
+    assert len({id(a) for a in seen}) == len(seen)  # one call per learn, with that agent
+    with pytest.raises(AssertionError, match="invalid_parameters"):  # learn(n) alone fails
+        check_agent(_make(NeedsTeacher), SyntheticMDP(horizon=3))

@@ -20,21 +20,12 @@ from riskrl.risk import CVaR
 TINY = random_mdp(2, 2, 3, rng=0)
 
 
-def with_teacher(cls, w, emb):
-    class Taught(cls):
-        def learn(self, n_episodes, teacher=None, progress=False):
-            teacher = teacher or BradleyTerryTeacher(w, emb, rng=0)
-            return super().learn(n_episodes, teacher, progress)
-
-    Taught.__name__ = cls.__name__
-    return Taught
-
-
 def test_check_agent():
     emb = visited_indicator_embedding(TINY)
-    cls = with_teacher(ICVaRRLHF, np.array([0.2, 0.9, 0.5, 0.1]), emb)
-    check_agent(lambda m, seed: cls(m, objective="nested", alpha=0.3, embedding=emb,
-                                    seed=seed), TINY, n_episodes=6)
+    w = np.array([0.2, 0.9, 0.5, 0.1])
+    check_agent(lambda m, seed: ICVaRRLHF(m, objective="nested", alpha=0.3, embedding=emb,
+                                          seed=seed), TINY, n_episodes=6,
+                make_teacher=lambda agent: BradleyTerryTeacher(w, emb, rng=0))
 
 
 def test_regret_counts_the_random_reference():

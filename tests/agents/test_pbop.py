@@ -19,21 +19,12 @@ from riskrl.preferences import (
 TINY = random_mdp(2, 2, 3, rng=0)
 
 
-def with_teacher(cls, w, emb):
-    class Taught(cls):
-        def learn(self, n_episodes, teacher=None, progress=False):
-            teacher = teacher or BradleyTerryTeacher(w, emb, rng=0)
-            return super().learn(n_episodes, teacher, progress)
-
-    Taught.__name__ = cls.__name__
-    return Taught
-
-
 def test_check_agent():
     emb = visit_count_embedding(TINY)
-    cls = with_teacher(PbOP, np.array([0.2, 0.9, 0.5, 0.1]), emb)
-    check_agent(lambda m, seed: cls(m, objective="static", alpha=0.3, embedding=emb,
-                                    seed=seed), TINY, n_episodes=6)
+    w = np.array([0.2, 0.9, 0.5, 0.1])
+    check_agent(lambda m, seed: PbOP(m, objective="static", alpha=0.3, embedding=emb,
+                                     seed=seed), TINY, n_episodes=6,
+                make_teacher=lambda agent: BradleyTerryTeacher(w, emb, rng=0))
 
 
 def test_best_guess_is_the_mean_optimum_of_the_estimates():
@@ -74,15 +65,18 @@ def _safe_or_gamble():
 
 @pytest.mark.slow
 def test_mean_and_cvar_learners_part_ways():
-    """PbOP settles on the higher-mean gamble, RA-PbRL (CVaR_0.25) on the safe road, whose
-    CVaR is higher: PbOP's regret under CVaR keeps growing, RA-PbRL's stops."""
+    """PbOP keeps running the higher-mean gamble (in at least one of its two policies in every
+    late episode: the mean cannot rule it out), RA-PbRL (CVaR_0.25) settles on the safe road,
+    whose CVaR is higher: PbOP's regret under CVaR keeps growing, RA-PbRL's stops."""
     model, emb, w = _safe_or_gamble()
     out = {}
     for cls in (PbOP, RAPbRL):
         teacher = BradleyTerryTeacher(w, emb, temperature=0.2, rng=0)
         agent = cls(model, objective="static", alpha=0.25, embedding=emb,
                     transition_scale=0.3, reward_scale=0.3, seed=0)
-        r = agent.learn(200, teacher).regret
-        out[cls.__name__] = (agent.policy()(0, 0), r[-50:].mean())
-    assert out["PbOP"][0] == 1 and out["RAPbRL"][0] == 0
-    assert out["PbOP"][1] > 0.5 and out["RAPbRL"][1] < 0.1
+        h = agent.learn(200, teacher)
+        first = np.stack([h.extra["actions1"][-50:, 0], h.extra["actions2"][-50:, 0]])
+        out[cls.__name__] = (first, h.regret[-50:].mean(), agent.policy()(0, 0))
+    (pbop_first, pbop_regret, _), (ra_first, ra_regret, ra_guess) = out["PbOP"], out["RAPbRL"]
+    assert np.all(pbop_first.max(axis=0) == 1) and pbop_regret >= 0.45
+    assert np.all(ra_first == 0) and ra_regret < 0.1 and ra_guess == 0

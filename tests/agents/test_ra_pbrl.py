@@ -8,7 +8,7 @@ import pytest
 from riskrl.agents import RAPbRL
 from riskrl.agents.checks import check_agent
 from riskrl.agents.ra_pbrl import brute_force_pair
-from riskrl.envs.tabular import random_mdp
+from riskrl.envs.tabular import TabularModel, random_mdp
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 from riskrl.planning import static_policy_distribution
 from riskrl.planning._traj_brute import PathPolicies
@@ -22,19 +22,6 @@ from riskrl.preferences import (
 TINY = random_mdp(2, 2, 3, rng=0)
 
 
-def with_teacher(cls, w, emb):
-    """The agent class with ``learn(n)`` drawing preferences from a fixed teacher (check_agent
-    calls ``learn(n_episodes)`` only)."""
-
-    class Taught(cls):
-        def learn(self, n_episodes, teacher=None, progress=False):
-            teacher = teacher or BradleyTerryTeacher(w, emb, rng=0)
-            return super().learn(n_episodes, teacher, progress)
-
-    Taught.__name__ = cls.__name__
-    return Taught
-
-
 def _teacher(emb, seed=0, **kw):
     return BradleyTerryTeacher(np.random.default_rng(seed).uniform(size=emb.dim), emb,
                                rng=seed, **kw)
@@ -43,9 +30,10 @@ def _teacher(emb, seed=0, **kw):
 @pytest.mark.parametrize("objective", ["static", "nested"])
 def test_check_agent(objective):
     emb = visited_indicator_embedding(TINY)
-    cls = with_teacher(RAPbRL, np.arange(emb.dim) / emb.dim, emb)
-    check_agent(lambda m, seed: cls(m, objective=objective, alpha=0.3, embedding=emb,
-                                    seed=seed), TINY, n_episodes=6)
+    w = np.arange(emb.dim) / emb.dim
+    check_agent(lambda m, seed: RAPbRL(m, objective=objective, alpha=0.3, embedding=emb,
+                                       seed=seed), TINY, n_episodes=6,
+                make_teacher=lambda agent: BradleyTerryTeacher(w, emb, rng=0))
 
 
 @pytest.mark.parametrize("objective", ["static", "nested"])
@@ -71,29 +59,50 @@ def test_regret_is_exact(objective):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("objective", ["static", "nested"])
+@pytest.mark.parametrize("K", [50, 100])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 @pytest.mark.parametrize("emb_name", ["counts", "indicator"])
-def test_pair_reaches_95_percent_of_brute_force_gap(objective, emb_name):
-    """S = A = 2, H = 3: after learning, the pair found (with a wider search than the default)
-    reaches >= 95% of the brute-force optimistic gap (every deterministic history policy, on
-    the agent's probe points plus 64 independent points of the confidence sets), and the true
-    optimum passes the elimination test."""
+@pytest.mark.parametrize("objective", ["static", "nested"])
+def test_pair_reaches_95_percent_of_brute_force_gap(objective, emb_name, seed, K):
+    """S = A = 2, H = 3, default search: after learning, the last plan's pair reaches >= 95%
+    of the brute-force optimistic gap (every deterministic history policy, on the agent's
+    probe points plus 8 x 8 independent points of the confidence sets), and the true optimum
+    passes the elimination test."""
     make = visit_count_embedding if emb_name == "counts" else visited_indicator_embedding
-    for seed, K in ((0, 50), (1, 100)):
-        model = random_mdp(2, 2, 3, rng=seed)
-        emb = make(model)
-        teacher = _teacher(emb, seed)
-        agent = RAPbRL(model, objective=objective, alpha=0.2, embedding=emb, seed=seed)
-        agent.learn(K, teacher)
-        agent.set_params(n_directions=2, n_random=4, n_oracle_points=64, n_refine=8,
-                         n_search=1).replan()
-        out = brute_force_pair(agent, n_models=8, n_weights=8, rng=0)
-        assert out["gap_agent"] >= 0.95 * out["gap_brute"], (seed, out["gap_agent"],
-                                                           out["gap_brute"])
-        plan = (static_trajectory_plan if objective == "static" else nested_trajectory_plan)(
-            model, teacher.w_star, emb, 0.2)
-        assert agent.in_kept_set(plan.policy)
-        assert out["kept"].sum() >= 2
+    model = random_mdp(2, 2, 3, rng=seed)
+    emb = make(model)
+    teacher = _teacher(emb, seed)
+    agent = RAPbRL(model, objective=objective, alpha=0.2, embedding=emb, seed=seed)
+    agent.learn(K, teacher)
+    out = brute_force_pair(agent, n_models=8, n_weights=8, rng=0)
+    assert out["kept"].sum() >= 2 and out["gap_brute"] > 0
+    assert out["gap_agent"] >= 0.95 * out["gap_brute"], (out["gap_agent"], out["gap_brute"])
+    plan = (static_trajectory_plan if objective == "static" else nested_trajectory_plan)(
+        model, teacher.w_star, emb, 0.2)
+    assert agent.in_kept_set(plan.policy)
+
+
+def test_brute_force_kept_set_is_subgame_perfect():
+    """The brute force counts a policy as optimal at z only if it is optimal from every
+    history: the exact planners' policies are, and the count does not collapse when z makes
+    histories unreachable (deterministic kernels)."""
+    emb = visit_count_embedding(TINY)
+    brute = PathPolicies(2, 2, 3, emb)
+    w = np.random.default_rng(3).normal(size=(4, emb.dim))
+    P = np.array(TINY.P)
+    P_det = np.eye(2)[np.argmax(P, axis=-1)]  # every transition deterministic
+    for kernel in (P, P_det):
+        model = TabularModel(kernel, np.zeros((3, 2, 2)), initial_state=0)
+        for objective, plan in (("static", static_trajectory_plan),
+                                ("nested", nested_trajectory_plan)):
+            sgp = brute.subgame_optimal(kernel, w, objective, 0.3)
+            values = brute.values(kernel, w, objective, 0.3)
+            for k in range(len(w)):
+                assert sgp[brute.index_of(plan(model, w[k], emb, 0.3).policy), k]
+                assert np.all(values[sgp[:, k], k] >= values[:, k].max() - 1e-9)
+            if objective == "nested" and kernel is P_det:  # root-optimal: many; sgp: one
+                root = values >= values.max(axis=0) - 1e-9
+                assert np.all(sgp.sum(0) == 1) and np.all(root.sum(0) > 1)
 
 
 def test_true_optimum_is_never_eliminated():

@@ -178,3 +178,31 @@ def test_deep_pbrl_arguments():
     env, agent, _ = build_agent(cell)
     env.close()
     assert cell["risk"] == "mean" and agent.objective == "mean"
+
+
+@pytest.mark.parametrize("stationary, per_step", [(True, False), (False, True), (True, True)])
+def test_reward_weights_make_the_trajectory_reward_the_return(stationary, per_step):
+    """w_star = "rewards": R[0].ravel() for S*A visit counts of a stationary model, R.ravel()
+    for per-step H*S*A counts; then r(xi) = <w_star, phi(xi)> is the model's own return."""
+    from riskrl.envs.tabular import random_mdp
+    from riskrl.preferences import Trajectory, visit_count_embedding
+
+    model = random_mdp(3, 2, 4, rng=np.random.default_rng(7), stationary=stationary)
+    emb = visit_count_embedding(model, per_step=per_step)
+    teacher = build_teacher(model, emb, 0, {"w_star": "rewards"})
+    R = np.asarray(model.R)
+    expected = R.ravel() if per_step else R[0].ravel()
+    assert emb.dim == expected.size
+    np.testing.assert_array_equal(teacher.w_star, expected)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        s, states, actions, ret = int(model.sample_initial(rng)), [], [], 0.0
+        for h in range(model.horizon):
+            a = int(rng.integers(model.n_actions))
+            states.append(s)
+            actions.append(a)
+            ret += R[h, s, a]
+            s = int(model.sample_next(h, s, a, rng))
+        states.append(s)
+        assert teacher.reward(Trajectory(np.array(states), np.array(actions))) == \
+            pytest.approx(ret, rel=1e-12, abs=1e-12)

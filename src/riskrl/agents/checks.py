@@ -23,6 +23,12 @@ Checks (each raises ``AssertionError`` naming the agent and what failed):
   different actions (``seeds_differ=False`` to skip, e.g. for deterministic problems);
 - ``save_load``: ``save`` then ``type(agent).load(path, env_or_model)`` gives the same
   parameters and the same actions.
+
+Agents whose ``learn`` needs more than the number of episodes (the preference learners take
+a teacher: ``learn(n_episodes, teacher)``) get it from ``make_teacher``::
+
+    check_agent(lambda m, seed: RAPbRL(m, embedding=emb, seed=seed), model,
+                make_teacher=lambda agent: BradleyTerryTeacher(w, emb, rng=0))
 """
 
 from __future__ import annotations
@@ -122,6 +128,7 @@ def check_agent(
     seeds_differ: bool = True,
     checks: Iterable[str] | None = None,
     max_invalid_per_param: int = 3,
+    make_teacher: Callable[[Any], Any] | None = None,
 ) -> None:
     """Run the agent conformance checks (see the module docstring).
 
@@ -140,6 +147,12 @@ def check_agent(
         A subset of {"parameters", "invalid_parameters", "not_fitted", "learn",
         "determinism", "save_load"}; None runs them all.
     max_invalid_per_param : int, default=3
+    make_teacher : callable agent -> teacher, or None, default=None
+        For agents that learn from a teacher (the preference learners'
+        ``learn(n_episodes, teacher)``): called before every ``learn`` with the agent about
+        to learn, and its result passed as the second argument. Return a fresh, seeded
+        teacher each time, so that the same seed gives the same answers (the determinism
+        check). None calls ``learn(n_episodes)``.
 
     Raises
     ------
@@ -154,6 +167,11 @@ def check_agent(
         from riskrl.errors import unknown_name
 
         raise unknown_name("check", sorted(unknown)[0], all_checks)
+    def learn(agent: Any, n: int) -> Any:
+        if make_teacher is None:
+            return agent.learn(n)
+        return agent.learn(n, make_teacher(agent))
+
     agent = make_agent(env_or_model, seeds[0])
     cls = type(agent)
     name = cls.__name__
@@ -177,7 +195,7 @@ def check_agent(
             for bad in invalid_values(cons, max_invalid_per_param):
                 broken = cls(**{**params, key: bad})
                 try:
-                    broken.learn(1)
+                    learn(broken, 1)
                 except (ValueError, TypeError) as exc:
                     if repr(key) not in str(exc) and key not in str(exc):
                         _fail(name, "invalid_parameters",
@@ -195,7 +213,7 @@ def check_agent(
             _fail(name, "not_fitted", "act() before learn() returned instead of raising.")
     if todo & {"learn", "determinism", "save_load"}:
         a = make_agent(env_or_model, seeds[0])
-        hist_a = a.learn(n_episodes)
+        hist_a = learn(a, n_episodes)
         acts_a = _actions(a, probes)
     if "learn" in todo:
         if len(hist_a) != n_episodes:
@@ -211,7 +229,7 @@ def check_agent(
             _fail(name, "learn", f"act() returned actions outside [0, {n_act}): {acts_a}.")
     if "determinism" in todo:
         b = make_agent(env_or_model, seeds[0])
-        hist_b = b.learn(n_episodes)
+        hist_b = learn(b, n_episodes)
         arr_a, arr_b = _history_arrays(hist_a), _history_arrays(hist_b)
         for key in arr_a:
             if key not in arr_b or not np.array_equal(arr_a[key], arr_b[key], equal_nan=True):
@@ -220,7 +238,7 @@ def check_agent(
             _fail(name, "determinism", "the same seed gave different actions.")
         if seeds_differ:
             c = make_agent(env_or_model, seeds[1])
-            hist_c = c.learn(n_episodes)
+            hist_c = learn(c, n_episodes)
             arr_c = _history_arrays(hist_c)
             same = all(np.array_equal(arr_a[k], arr_c.get(k), equal_nan=True) for k in arr_a)
             if same and _actions(c, probes) == acts_a:

@@ -23,20 +23,41 @@ Neither maximisation has a closed form. riskrl's method (each choice documented 
    the static objective the CVaR of the reward is optimised under the optimistic per-node
    kernel of the nested mean pass, alternating the budget b and the policy (warm-started,
    :func:`riskrl.planning._traj_engine.alternating_budget`). ``n_oracle_points`` more oracles
-   run at random concrete probe points. Each candidate is optimal at a point of (a relaxation
-   of) the sets: it "can still be optimal".
+   run at points of the probe grid (step 3), exact at concrete points, batched per model (one
+   backward pass for all weights; static: one shortfall pass over every attainable budget of
+   every weight). Each candidate is optimal at a point of (a relaxation of) the sets: it "can
+   still be optimal".
 2. *Elimination.* A candidate is dropped if UCB(pi) < max LCB(pi') with UCB/LCB = V^{pi,+/-} at
    w_hat over the relaxed balls (static: one-pass budget bounds) +- beta s(pi), s(pi) = max over
    the policy's leaves of ||phi||_{V^-1} (risk measures are 1-Lipschitz in the sup norm). No
    policy that is optimal for some (P, w) in the sets fails this test
    (:meth:`RAPbRL.in_kept_set` applies it to any policy, e.g. the true optimum).
-3. *Pair.* The joint gap of two candidates is maximised over concrete probe points (P_hat,
-   the reach-averaged per-node extremes of the first oracle, S "drift" kernels, ``n_random``
-   random boundary kernels; the probe weights, w_hat +- every axis, 2 ``n_random`` random
-   boundary weights), and, for the ``n_refine`` best pairs, at a pair-specific point found by
-   alternating a weight step (the exact maximiser over the ellipsoid of the gap linearised at
-   the current w) and a kernel step (optimistic extremes of pi where it visits more, pessimistic
-   ones of pi' elsewhere). ``n_search`` rounds re-run the oracles at the chosen pair's point.
+3. *Pair.* The joint gap max_z V^pi_z - V^pi'_z of two kept candidates is maximised over
+   concrete points z: the probe grid, models (P_hat, the reach-averaged per-node extremes of
+   the first oracle, S "drift" kernels, ``n_random`` random boundary kernels) times weights
+   (the probe weights, w_hat +- every axis, 2 ``n_random`` random boundary weights), and
+   pair-specific points. A *screen* runs the first refinement round for every pair at once:
+   the kernel step M_ij (the optimistic extremes of pi where it visits more, the pessimistic
+   ones of pi' elsewhere) and weight steps w_ij (the exact maximiser over the ellipsoid of the
+   gap linearised at (P_hat, w_hat) and at (M_ij, w_hat)). Then, best first, the two best
+   pairs not yet refined are *refined* from their screen point (alternating kernel steps,
+   on small trees a search over kernel rows (each (h, s, a) row set to P_hat's or to a drift
+   kernel's), and weight steps) and their points join the grid, where every pair is
+   evaluated; this stops when the best pair has been refined or after ``n_refine``
+   refinements. ``n_search`` rounds re-run the oracles (at the whole grid, now with the
+   refined points, when ``n_oracle_points`` covers it, else at the chosen pair's point): the
+   policies optimal there join the candidates and the pair is chosen again (pairs refined
+   before are not refined twice).
+
+   *Search amount.* ``"auto"`` (the default of ``n_oracle_points``, ``n_random``,
+   ``n_refine`` and ``n_search``) scales with the history tree, r = SEARCH_NODES // tree size
+   (SEARCH_NODES = 20000): min(grid, r) oracles at random grid points, min(4, 2 + r) random
+   kernels, 2 + r refinements, min(8, r) row-search moves per refinement, and one search
+   round when the oracles cover the grid. Tiny models get a near-exhaustive search (S = A =
+   2, H = 3: 70 nodes, r = 285: an oracle at every grid point, 4 random kernels, refinement
+   until the chosen pair is refined, one search round); at S = 4, A = 3, H = 6 (74256 nodes,
+   r = 0) it is 0 extra oracles, 2 random kernels, 2 refinements without row search and no
+   search round.
 4. *Lazy re-planning.* Plans are recomputed when the number of episodes has grown by the
    factor ``replan_ratio`` since the last plan (the doubling trick): about log K / log ratio
    plans in K episodes.
@@ -56,22 +77,27 @@ linear stochastic bandits. NeurIPS 2011 (the ellipsoid, lazy updates).
 
 from __future__ import annotations
 
+import itertools
 import time
 from numbers import Integral, Real
 from typing import Any, ClassVar
 
 import numpy as np
 
-from riskrl._validation import Interval
+from riskrl._validation import Interval, StrOptions
 from riskrl.agents._pbrl_common import PbRLBase
 from riskrl.planning._traj_engine import (
     alternating_budget,
     average_kernel,
     dag_kernel_average,
     eval_nested,
+    eval_nested_models,
     leaf_distribution,
+    leaf_distribution_models,
+    nested_leaf_weights_models,
     node_reach,
     solve_nested,
+    solve_shortfall,
 )
 from riskrl.planning._traj_sets import (
     ball_samples,
@@ -88,11 +114,23 @@ EXACT_STATIC_NODES = 4096
 """History trees with at most this many nodes get the exact static oracle (branch and bound
 over the budget); larger ones the alternating local search."""
 
+VALUE_CHUNK = 2_000_000
+"""Elements of the largest array when a policy is evaluated at many models at once."""
+
+MAX_SWEEPS = 8
+"""Most moves of the kernel-row search of a refinement (small trees only)."""
+
+SEARCH_NODES = 20_000
+"""Budget of the ``"auto"`` search in history-tree nodes, r = SEARCH_NODES // tree size:
+``n_oracle_points`` min(grid, r), ``n_random`` min(4, 2 + r), ``n_refine`` 2 + r,
+min(MAX_SWEEPS, r) row-search moves per refinement, and ``n_search`` 1 if the oracles cover
+the grid, else 0 (module docstring, step 3)."""
+
 
 def _static_leaf_plan(tree: Any, P: np.ndarray, mu: np.ndarray, rewards: np.ndarray,
                       alpha: float, radius: np.ndarray | None, sense: int) -> HistoryPolicy:
     """Exact static plan for arbitrary leaf rewards (the rewards given per leaf)."""
-    from riskrl.planning._traj_engine import maximize_budget, solve_shortfall
+    from riskrl.planning._traj_engine import maximize_budget
 
     cands = np.unique(rewards)
 
@@ -136,15 +174,21 @@ class RAPbRL(PbRLBase):
         Extra oracle probes: if > 0, w_hat +- beta V^-1 d / ||d||_{V^-1} along the last pair's
         gap direction d and w_hat +- each of the ``n_directions`` most uncertain axes of the
         reward ellipsoid.
-    n_random : int >= 0, default=2
-        Random boundary kernels (and twice as many weights) among the probe points.
-    n_oracle_points : int >= -1, default=0
-        Extra oracles at random concrete probe points; -1 runs one at every probe point (a
-        wide search, for small models).
-    n_refine : int >= 0, default=2
-        Best pairs whose gap is refined at a pair-specific point.
-    n_search : int >= 0, default=0
-        Rounds of re-running the oracles at the chosen pair's point and choosing again.
+    n_random : int >= 0 or "auto", default="auto"
+        Random boundary kernels (and twice as many weights) among the probe points; "auto"
+        is min(4, 2 + r), r = SEARCH_NODES // history-tree size (4 on trees of at most
+        10000 nodes, 2 beyond 20000).
+    n_oracle_points : int >= -1 or "auto", default="auto"
+        Extra oracles at random points of the probe grid; -1 runs one at every point;
+        "auto" runs min(grid size, r) (every point at S = A = 2, H = 3; none at S = 4,
+        A = 3, H = 6).
+    n_refine : int >= 0 or "auto", default="auto"
+        Most pair refinements per choice (best first, see the module docstring); "auto" is
+        2 + r, which on small trees refines until the chosen pair has been refined.
+    n_search : int >= 0 or "auto", default="auto"
+        Rounds of re-running the oracles (at the whole grid, grown by the refined points, if
+        ``n_oracle_points`` covers it, else at the chosen pair's point) and choosing again;
+        "auto" is 1 when the oracles cover the grid (small trees), else 0.
     replan_ratio : float > 1, default=1.25
         Lazy re-planning factor.
     stationary : "auto" or bool, default="auto"
@@ -171,10 +215,10 @@ class RAPbRL(PbRLBase):
     _parameter_constraints: ClassVar[dict[str, list]] = {
         **PbRLBase._parameter_constraints,
         "n_directions": [Interval(Integral, 0, None)],
-        "n_random": [Interval(Integral, 0, None)],
-        "n_oracle_points": [Interval(Integral, -1, None)],
-        "n_refine": [Interval(Integral, 0, None)],
-        "n_search": [Interval(Integral, 0, None)],
+        "n_random": [Interval(Integral, 0, None), StrOptions({"auto"})],
+        "n_oracle_points": [Interval(Integral, -1, None), StrOptions({"auto"})],
+        "n_refine": [Interval(Integral, 0, None), StrOptions({"auto"})],
+        "n_search": [Interval(Integral, 0, None), StrOptions({"auto"})],
         "replan_ratio": [Interval(Real, 1, None, closed="neither")],
     }
 
@@ -182,8 +226,10 @@ class RAPbRL(PbRLBase):
                  embedding: Any = None, delta: float = 0.1, link: str = "logistic",
                  temperature: float = 1.0, reg: float = 1.0, transition_scale: float = 1.0,
                  reward_scale: float = 1.0, weight_bound: float | None = None,
-                 n_directions: int = 0, n_random: int = 2, n_oracle_points: int = 0,
-                 n_refine: int = 2, n_search: int = 0, replan_ratio: float = 1.25,
+                 n_directions: int = 0, n_random: int | str = "auto",
+                 n_oracle_points: int | str = "auto",
+                 n_refine: int | str = "auto", n_search: int | str = "auto",
+                 replan_ratio: float = 1.25,
                  stationary: Any = "auto", seed: int | None = 0):
         self.model = model
         self.objective = objective
@@ -256,24 +302,30 @@ class RAPbRL(PbRLBase):
         probes = self._probe_weights(conf)
         fresh += [self._oracle(conf, feats @ w, 2 + slot) for slot, w in enumerate(probes)]
         self._probe_points(conf, probes)
-        if self.n_oracle_points < 0:  # the oracle at every probe point (small models)
-            points = [(P_m, w) for P_m in conf["models"] for w in conf["W"]]
-        else:
-            points = [(conf["models"][int(self.rng_.integers(len(conf["models"])))],
-                       conf["W"][int(self.rng_.integers(len(conf["W"])))])
-                      for _ in range(self.n_oracle_points)]
-        fresh += [self._concrete_oracle(conf, P_m, w) for P_m, w in points]
+        n_m, n_w = len(conf["models"]), len(conf["W"])
+        n_points = self._search_amount(self.n_oracle_points, 0, n_m * n_w)
+        every = n_points < 0 or n_points >= n_m * n_w
+        points = np.arange(n_m * n_w) if every else np.sort(
+            self.rng_.choice(n_m * n_w, size=n_points, replace=False))
+        fresh += self._grid_oracles(conf, points // n_w, points % n_w)
         self.timings_["planning"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        self._refined: list[tuple[np.ndarray, np.ndarray]] = []
         self._set_pool(conf, _unique(fresh, self._starts))
         i, j, point = self._choose_pair(conf)
-        for _ in range(self.n_search):
+        n_search = int(every) if self.n_search == "auto" else int(self.n_search)
+        for _ in range(n_search):
             if point is None:
                 break
             t1 = time.perf_counter()
-            extra = [self._oracle(conf, feats @ point[1], 2 + len(probes)),
-                     self._concrete_oracle(conf, point[0], point[1])]
+            if every:  # the grid has grown (refined points): the oracle at every new point
+                m, k = np.divmod(np.arange(len(conf["models"]) * len(conf["W"])),
+                                 len(conf["W"]))
+                new = (m >= n_m) | (k >= n_w)
+                n_m, n_w = len(conf["models"]), len(conf["W"])
+                extra = self._grid_oracles(conf, m[new], k[new])
+            else:
+                extra = [self._oracle(conf, feats @ point[1], 2 + len(probes)),
+                         *self._concrete_oracles(conf, point[0], point[1][None])]
             self.timings_["planning"] += time.perf_counter() - t1
             known = {p.key(self._starts) for p in self.pool_}
             extra = [p for p in _unique(extra, self._starts) if p.key(self._starts) not in known]
@@ -314,13 +366,14 @@ class RAPbRL(PbRLBase):
     def _probe_points(self, conf: dict[str, Any], probes: list) -> None:
         """Concrete models and weights of the joint gaps (see the module docstring)."""
         axes = ellipsoid_axes(conf["Vi"], conf["beta"])
+        n_random = self._search_amount(self.n_random, 2, 4)
         probes = np.array(probes).reshape(-1, conf["w"].shape[0])
         conf["W"] = np.vstack([conf["w"][None], probes, conf["w"] + axes, conf["w"] - axes,
                                ellipsoid_samples(conf["w"], conf["Vi"], conf["beta"],
-                                                 2 * self.n_random, self.rng_)])
+                                                 2 * n_random, self.rng_)])
         conf["models"] = [conf["P"], *conf.pop("first_models"),
                           *drift_models(conf["P"], conf["radius"]),
-                          *ball_samples(conf["P"], conf["radius"], self.n_random, self.rng_,
+                          *ball_samples(conf["P"], conf["radius"], n_random, self.rng_,
                                         self.trans_.stationary)]
 
     def _oracle(self, conf: dict[str, Any], leaf_values: np.ndarray,
@@ -348,32 +401,76 @@ class RAPbRL(PbRLBase):
                 average_kernel(tree, kernels, node_reach(tree, kernels, mu, acts), P, st), k_lo]
         return HistoryPolicy(tree, acts)
 
-    def _concrete_oracle(self, conf: dict[str, Any], P_m: np.ndarray,
-                         w: np.ndarray) -> HistoryPolicy:
-        """The optimal policy at one concrete model of the balls and weight w."""
+    def _grid_oracles(self, conf: dict[str, Any], models: np.ndarray,
+                      weights: np.ndarray) -> list[HistoryPolicy]:
+        """Concrete oracles at the grid points (models[k], weights[k]) (indices), batched per
+        model."""
+        out = []
+        for m in np.unique(models):
+            out += self._concrete_oracles(conf, conf["models"][m], conf["W"][weights[models == m]])
+        return out
+
+    def _search_amount(self, value: int | str, base: int, cap: int) -> int:
+        """A search parameter's value, ``"auto"`` resolved by the node budget SEARCH_NODES."""
+        if value != "auto":
+            return int(value)
+        return min(cap, base + SEARCH_NODES // max(self.tree_.size, 1))
+
+    def _concrete_oracles(self, conf: dict[str, Any], P_m: np.ndarray,
+                          W: np.ndarray) -> list[HistoryPolicy]:
+        """The optimal policy at one concrete model of the balls for each weight (rows of W).
+
+        Nested: one backward pass for all weights. Static, trees of at most
+        EXACT_STATIC_NODES nodes: exact, F(b) = b - G(b) / alpha at every attainable reward of
+        each weight in one shortfall pass (the least maximising budget), then the shortfall
+        policy at that budget; larger trees: the alternating local search per weight.
+        """
         objective, alpha = self._plan_objective()
         tree, mu = self.tree_, conf["mu"]
-        rewards = (tree.leaf_features @ w)[None]
-        nested = self._nested_planning()
-        _, acts = solve_nested(tree, P_m, mu, rewards, alpha if nested else 1.0)
-        acts = [a[0] for a in acts]
-        if not nested and tree.size <= EXACT_STATIC_NODES:
-            acts = list(_static_leaf_plan(tree, P_m, mu, rewards[0], alpha, None, 0).actions)
-        elif not nested:
+        R = np.atleast_2d(W) @ tree.leaf_features.T                   # (n_w, n_H)
+        n_w, n_H = R.shape
+        if self._nested_planning():
+            _, acts = solve_nested(tree, P_m, mu, R, alpha)
+        elif tree.size <= EXACT_STATIC_NODES:
+            b = R.ravel()
+            G = solve_shortfall(tree, P_m, mu, np.repeat(R, n_H, axis=0), b)
+            F = (b - G / alpha).reshape(n_w, n_H)
+            top = F.max(axis=1, keepdims=True)
+            near = F >= top - 1e-12 * np.maximum(1.0, np.abs(top))
+            b_star = np.where(near, R, np.inf).min(axis=1)
+            _, acts = solve_shortfall(tree, P_m, mu, R, b_star, return_actions=True)
+        else:
+            _, mean_acts = solve_nested(tree, P_m, mu, R, 1.0)
             kernels = [np.broadcast_to(P_m[h], (tree.n_nodes(h),) + P_m[h].shape)
                        for h in range(tree.horizon)]
-            _, acts, _ = alternating_budget(tree, mu, rewards[0], alpha, kernels, acts,
-                                            max_iter=2)
-        return HistoryPolicy(tree, acts)
+            out = []
+            for k in range(n_w):
+                _, a_k, _ = alternating_budget(tree, mu, R[k], alpha, kernels,
+                                               [a[k] for a in mean_acts], max_iter=2)
+                out.append(HistoryPolicy(tree, a_k))
+            return out
+        return [HistoryPolicy(tree, [a[k] for a in acts]) for k in range(n_w)]
 
     # --- elimination and pairs ------------------------------------------------------------
     def _set_pool(self, conf: dict[str, Any], candidates: list[HistoryPolicy]) -> None:
-        stats = [self._bounds(conf, pi) for pi in candidates]
+        """Keep the candidates with UCB >= max LCB; give the kept ones their probe-grid values."""
+        cache = conf.setdefault("bounds", {})
+        stats = []
+        for pi in candidates:
+            key = pi.key(self._starts)
+            if key not in cache:
+                cache[key] = self._bounds(conf, pi)
+            stats.append(cache[key])
         lcb = max(s["lcb"] for s in stats)
         self._lcb_max = float(lcb)
         keep = [i for i, s in enumerate(stats) if s["ucb"] >= lcb - 1e-9 * max(1.0, abs(lcb))]
         self.pool_ = [candidates[i] for i in keep]
         self._stats = [stats[i] for i in keep]
+        shape = (len(conf["models"]), len(conf["W"]))
+        for st in self._stats:
+            if st.get("grid") is None or st["grid"].shape != shape:
+                st["grid"] = self._values_at(conf, st["policy"], conf["models"],
+                                             conf["W"]).reshape(shape)
 
     def _bounds(self, conf: dict[str, Any], pi: HistoryPolicy) -> dict[str, Any]:
         objective, alpha = self._plan_objective()
@@ -385,26 +482,33 @@ class RAPbRL(PbRLBase):
                                   alpha, conf["radius"], +1)
         lo = relaxed_policy_bound(self.tree_, conf["P"], conf["mu"], conf["w"], pi, objective,
                                   alpha, conf["radius"], -1)
-        out = {"policy": pi, "ucb": up + beta * slack, "lcb": lo - beta * slack,
-               "g": self._envelope_features(conf, pi, conf["P"], conf["w"])}
-        if "W" in conf:
-            out["joint"] = self._values_at(conf, pi, conf["models"], conf["W"])
-        return out
+        return {"policy": pi, "ucb": up + beta * slack, "lcb": lo - beta * slack,
+                "g": self._envelope_features(conf, pi, conf["P"], conf["w"])}
 
     def _values_at(self, conf: dict[str, Any], pi: HistoryPolicy, models: list,
-                   W: np.ndarray) -> np.ndarray:
-        """Values of pi at every (model, weight) of the grid: shape (n_models * n_w,)."""
+                   W: np.ndarray, paired: bool = False) -> np.ndarray:
+        """Values of pi at every (model, weight) of the grid: shape (n_models * n_w,); with
+        ``paired``, at each (models[k], W[k]) only: shape (n_models,)."""
         objective, alpha = self._plan_objective()
         dag = pi.dag(self._starts)
         R = np.atleast_2d(W) @ dag.leaf_features.T                 # (n_w, n'_H)
+        # Models in chunks: about VALUE_CHUNK elements in the widest level's arrays.
+        n_r = 1 if paired else R.shape[0]
+        width = (n_r + 1) * max(len(a) for a in dag.actions) * self.tree_.n_states ** 2
+        step = max(1, VALUE_CHUNK // width)
         out = []
-        for P in models:
+        for start in range(0, len(models), step):
+            Ps = np.stack(models[start:start + step])
+            Rs = R[start:start + len(Ps), None] if paired else R[None]  # (n_P or 1, n_r, n')
             if self._nested_planning():
-                out.append(eval_nested(dag, P, conf["mu"], R, alpha))
+                out.append(eval_nested_models(dag, Ps, conf["mu"], Rs, alpha).ravel())
             else:
-                p = leaf_distribution(dag, P, conf["mu"])
-                order = np.argsort(R, axis=1, kind="stable")
-                out.append(cvar_of_atoms(np.take_along_axis(R, order, 1), p[order], alpha))
+                p = leaf_distribution_models(dag, Ps, conf["mu"])  # (n_P, n'_H)
+                order = np.argsort(Rs, axis=-1, kind="stable")
+                p_s = np.take_along_axis(np.broadcast_to(p[:, None], (len(Ps), n_r, p.shape[1])),
+                                         np.broadcast_to(order, (len(Ps),) + order.shape[1:]),
+                                         -1)
+                out.append(cvar_of_atoms(np.take_along_axis(Rs, order, -1), p_s, alpha).ravel())
         return np.concatenate(out)
 
     def _envelope_features(self, conf: dict[str, Any], pi: HistoryPolicy, P: np.ndarray,
@@ -425,14 +529,37 @@ class RAPbRL(PbRLBase):
             q[order] = take / max(take.sum(), 1e-300)
         return q @ feats
 
-    def _refine(self, conf: dict[str, Any], si: dict, sj: dict,
-                n_iter: int = 3) -> tuple[float, np.ndarray, np.ndarray]:
-        """Largest gap of (i, j) found by alternating weight and kernel steps from w_hat.
+    def _envelope_features_models(self, conf: dict[str, Any], pi: HistoryPolicy,
+                                  models: list, w: np.ndarray) -> np.ndarray:
+        """:meth:`_envelope_features` at several models at once: shape (n_models, dim)."""
+        alpha = self._plan_objective()[1]
+        dag = pi.dag(self._starts)
+        feats = dag.leaf_features
+        rewards = feats @ w
+        Ps = np.stack(models)
+        if self._nested_planning():
+            q = nested_leaf_weights_models(dag, Ps, conf["mu"], rewards, alpha)
+        else:
+            p = leaf_distribution_models(dag, Ps, conf["mu"])[:, np.argsort(rewards,
+                                                                             kind="stable")]
+            c = np.cumsum(p, axis=1)
+            take = np.clip(np.minimum(c, alpha) - (c - p), 0.0, None)
+            q = np.empty_like(p)
+            q[:, np.argsort(rewards, kind="stable")] = take / np.maximum(
+                take.sum(1, keepdims=True), 1e-300)
+        return q @ feats
 
-        Weight step: w <- w_hat + beta V^-1 d / ||d||_{V^-1}, d = g_i(w) - g_j(w) (the exact
-        maximiser over the ellipsoid of the gap linearised at w). Kernel step: at each
-        (h, s, a) the optimistic extreme for pi_i where pi_i visits it more than pi_j does,
-        else the pessimistic extreme for pi_j (both evaluated at w).
+    def _refine(self, conf: dict[str, Any], si: dict, sj: dict, start: tuple | None = None,
+                n_iter: int = 3) -> tuple[float, np.ndarray, np.ndarray]:
+        """Largest gap of (i, j) found by alternating kernel and weight steps from w_hat.
+
+        Kernel step (at the current w): at each (h, s, a) the optimistic extreme for pi_i
+        where pi_i visits it more than pi_j does, else the pessimistic extreme for pi_j (or the
+        previous round's kernel if better); then, on small trees, the row search of
+        :meth:`_row_search`. Weight step: w <- w_hat + beta V^-1 d / ||d||_{V^-1}, d = g_i -
+        g_j at the current point (the exact maximiser over the ellipsoid of the gap
+        linearised there). Stops after ``n_iter`` weight steps or a round without gain.
+        ``start`` (model, w) is a point to start from if it is better (the pair's screen).
 
         Returns
         -------
@@ -440,48 +567,191 @@ class RAPbRL(PbRLBase):
         """
         risk = self._plan_objective()[1] if self._nested_planning() else 1.0
         st = self.trans_.stationary
-        di, dj = si["policy"].dag(self._starts), sj["policy"].dag(self._starts)
-        w = conf["w"]
-        points = []
-        for t in range(n_iter + 1):
+        pi, pj = si["policy"], sj["policy"]
+        di, dj = pi.dag(self._starts), pj.dag(self._starts)
+        sweeps = min(MAX_SWEEPS, SEARCH_NODES // max(self.tree_.size, 1))
+        w, best = conf["w"], None
+        for _ in range(n_iter + 1):
             k_up, r_up = dag_kernel_average(di, conf["P"], conf["mu"], di.leaf_features @ w,
                                             risk, conf["radius"], +1, st)
             k_lo, r_lo = dag_kernel_average(dj, conf["P"], conf["mu"], dj.leaf_features @ w,
                                             risk, conf["radius"], -1, st)
-            model = np.where((r_up >= r_lo)[..., None], k_up, k_lo)
-            gap = float((self._values_at(conf, si["policy"], [model], w)
-                         - self._values_at(conf, sj["policy"], [model], w))[0])
-            points.append((gap, model, w))
-            if t == n_iter:
+            models = [np.where((r_up >= r_lo)[..., None], k_up, k_lo)]
+            if best is not None:
+                models.append(best[1])
+            gaps = self._values_at(conf, pi, models, w) - self._values_at(conf, pj, models, w)
+            k = int(np.argmax(gaps))
+            model, gap = models[k], float(gaps[k])
+            if start is not None:
+                g0 = float((self._values_at(conf, pi, [start[0]], start[1])
+                            - self._values_at(conf, pj, [start[0]], start[1]))[0])
+                if g0 > gap:
+                    model, w, gap = start[0], start[1], g0
+                start = None
+            if sweeps:
+                model, gap = self._row_search(conf, pi, pj, model, w, gap, sweeps)
+            if best is not None and gap <= best[0] + 1e-12 * max(1.0, abs(best[0])):
                 break
-            d = (self._envelope_features(conf, si["policy"], model, w)
-                 - self._envelope_features(conf, sj["policy"], model, w))
+            best = (gap, model, w)
+            d = (self._envelope_features(conf, pi, model, w)
+                 - self._envelope_features(conf, pj, model, w))
             nd = float(np.sqrt(max(d @ conf["Vi"] @ d, 0.0)))
             if nd <= 1e-12:
                 break
             w = conf["w"] + conf["beta"] * conf["Vi"] @ d / nd
-        best = max(points, key=lambda p: p[0])
-        self._refined.append((best[1], best[2]))
         return best
 
+    def _row_search(self, conf: dict[str, Any], pi: HistoryPolicy, pj: HistoryPolicy,
+                    model: np.ndarray, w: np.ndarray, gap: float,
+                    sweeps: int) -> tuple[np.ndarray, float]:
+        """Best-improvement search over the kernel rows for the gap of (pi, pj) at w.
+
+        A move sets one (h, s, a) row (one (s, a) row for all h with a stationary estimate)
+        to P_hat's row or to that of one of the S drift kernels of :func:`drift_models`
+        (every one in the ball); all moves are evaluated at once and the best is taken, up
+        to ``sweeps`` times, while the gap grows.
+        """
+        if "rows" not in conf:
+            conf["rows"] = [conf["P"], *drift_models(conf["P"], conf["radius"])]
+        H, S, A, _ = model.shape
+        # (rows to set, row to read): every step at once with a stationary estimate.
+        steps = [(slice(None), 0)] if self.trans_.stationary else [(h, h) for h in range(H)]
+        for _ in range(sweeps):
+            cands = []
+            for (h, h_src), s, a, src in itertools.product(steps, range(S), range(A),
+                                                            conf["rows"]):
+                if not np.array_equal(model[h_src, s, a], src[h_src, s, a]):
+                    m = model.copy()
+                    m[h, s, a] = src[h_src, s, a]
+                    cands.append(m)
+            if not cands:
+                break
+            gaps = self._values_at(conf, pi, cands, w) - self._values_at(conf, pj, cands, w)
+            k = int(np.argmax(gaps))
+            if gaps[k] <= gap + 1e-12 * max(1.0, abs(gap)):
+                break
+            model, gap = cands[k], float(gaps[k])
+        return model, gap
+
+    def _extend_grid(self, conf: dict[str, Any], models_new: list, W_new: np.ndarray) -> None:
+        """Add models and weights to the probe grid: every candidate's values at the new
+        models times all weights and at the old models times the new weights."""
+        W_new = np.asarray(W_new).reshape(-1, conf["w"].shape[0])
+        W_all = np.vstack([conf["W"], W_new])
+        n_m = len(conf["models"])
+        for st in self._stats:
+            pi, parts = st["policy"], [st["grid"]]
+            if len(W_new):
+                col = self._values_at(conf, pi, conf["models"], W_new).reshape(n_m, -1)
+                parts = [np.hstack([st["grid"], col])]
+            if models_new:
+                parts.append(self._values_at(conf, pi, models_new, W_all).reshape(
+                    len(models_new), -1))
+            st["grid"] = np.vstack(parts)
+        conf["models"] = [*conf["models"], *models_new]
+        conf["W"] = W_all
+
+    def _pair_screen(self, conf: dict[str, Any]) -> np.ndarray:
+        """(n, n) screening gaps of every ordered pair (i, j) of kept candidates: the first
+        round of :meth:`_refine` for all pairs at once.
+
+        Two weights per pair: w_ij = w_hat + beta V^-1 d / ||d||_{V^-1} with d = g_i - g_j
+        at (P_hat, w_hat), and w'_ij, the same with d at (M_ij, w_hat), M_ij the kernel step
+        at w_hat (pi_i's optimistic extremes where it visits more, pi_j's pessimistic ones
+        elsewhere); each is the maximiser over the ellipsoid of the gap linearised there
+        (the mirrored weights are those of (j, i)). The screen is the larger gap at
+        (M_ij, w_ij) and (M_ij, w'_ij); ``self._screen_points`` keeps that point as the
+        pair's start for :meth:`_refine`.
+        """
+        n = len(self._stats)
+        risk = self._plan_objective()[1] if self._nested_planning() else 1.0
+        Vi, beta, w = conf["Vi"], conf["beta"], conf["w"]
+
+        def steps(D: np.ndarray) -> np.ndarray:  # (n, n, dim) directions -> weights
+            nd = np.sqrt(np.maximum(np.einsum("ijd,de,ije->ij", D, Vi, D), 1e-300))
+            return w + beta * (D @ Vi) / nd[..., None]
+
+        G = np.array([st["g"] for st in self._stats])
+        W1 = steps(G[:, None, :] - G[None, :, :])                    # W1[i, j] = w_ij
+        for st in self._stats:
+            if "k_up" not in st:
+                dag = st["policy"].dag(self._starts)
+                r = dag.leaf_features @ w
+                st["k_up"], st["r_up"] = dag_kernel_average(
+                    dag, conf["P"], conf["mu"], r, risk, conf["radius"], +1,
+                    self.trans_.stationary)
+                st["k_lo"], st["r_lo"] = dag_kernel_average(
+                    dag, conf["P"], conf["mu"], r, risk, conf["radius"], -1,
+                    self.trans_.stationary)
+        M = [[np.where((si["r_up"] >= sj["r_lo"])[..., None], si["k_up"], sj["k_lo"])
+              for sj in self._stats] for si in self._stats]               # M[i][j] = M_ij
+        # pi_i's envelope features at M_ij (slot 0) and at M_ji (slot 1), at w_hat.
+        E = np.empty((n, n, 2, w.shape[0]))
+        for i, st in enumerate(self._stats):
+            own = [*M[i], *[M[j][i] for j in range(n)]]
+            E[i, :, 0], E[i, :, 1] = np.split(
+                self._envelope_features_models(conf, st["policy"], own, w), 2)
+        W2 = steps(E[:, :, 0] - E.transpose(1, 0, 2, 3)[:, :, 1])     # W2[i, j] = w'_ij
+        U = np.empty((n, n, 4))  # pi_i at (M_ij, w_ij), (M_ij, w'_ij), (M_ji, w_ji), (M_ji, w'_ji)
+        for i, st in enumerate(self._stats):
+            mine, theirs = M[i], [M[j][i] for j in range(n)]
+            U[i] = self._values_at(conf, st["policy"], [*mine, *mine, *theirs, *theirs],
+                                   np.concatenate([W1[i], W2[i], W1[:, i], W2[:, i]]),
+                                   paired=True).reshape(4, n).T
+        # Gap of (i, j): pi_i's value minus pi_j's at the same point (pi_j's "ji" slots).
+        at_1 = U[:, :, 0] - U[:, :, 2].T
+        at_2 = U[:, :, 1] - U[:, :, 3].T
+        screen = np.maximum(at_1, at_2)
+        np.fill_diagonal(screen, -np.inf)
+        self._screen_points = (M, np.where((at_2 > at_1)[..., None], W2, W1))
+        return screen
+
     def _choose_pair(self, conf: dict[str, Any]):
-        """argmax over kept pairs (i != j) of the joint gap; refined for the best pairs."""
+        """argmax over kept pairs (i != j) of the joint gap, best first.
+
+        The gap of (i, j) is the larger of its largest over the probe grid and its screen
+        (:meth:`_pair_screen`). Rounds: the two best pairs not yet refined are refined from
+        their screen points and the points found join the grid (so every pair is evaluated
+        there); this stops when the best pair has been refined or after ``n_refine``
+        refinements (an unrefined best pair's screen point then joins the grid, so that the
+        pair's gap is attained at a probe point). Returns i, j and the grid point (model, w)
+        where the gap of (i, j) is largest.
+        """
         n = len(self.pool_)
         if n == 1:
             return 0, 0, None
-        J = np.array([s["joint"] for s in self._stats])            # (n, n_z)
-        gap = (J[:, None, :] - J[None, :, :]).max(-1)
-        np.fill_diagonal(gap, -np.inf)
-        points: dict[tuple[int, int], tuple] = {}
-        for f in np.argsort(-gap, axis=None, kind="stable")[: self.n_refine]:
-            i, j = (int(x) for x in np.unravel_index(int(f), gap.shape))
-            if i != j:
-                g, model, w = self._refine(conf, self._stats[i], self._stats[j])
-                if g > gap[i, j]:
-                    gap[i, j] = g
-                    points[(i, j)] = (model, w)
-        i, j = (int(x) for x in np.unravel_index(int(np.argmax(gap)), gap.shape))
-        return i, j, points.get((i, j))
+        budget = self._search_amount(self.n_refine, 2, n * (n - 1))
+        screen = self._pair_screen(conf)
+        keys = [st["policy"].key(self._starts) for st in self._stats]
+        refined = conf.setdefault("refined", set())  # pairs refined in this plan (by key)
+        done = {(a, b) for a in range(n) for b in range(n) if (keys[a], keys[b]) in refined}
+        while True:
+            J = np.array([st["grid"].ravel() for st in self._stats])   # (n, n_m * n_w)
+            gap = np.maximum((J[:, None, :] - J[None, :, :]).max(-1), screen)
+            np.fill_diagonal(gap, -np.inf)
+            order = [tuple(int(x) for x in np.unravel_index(int(f), gap.shape))
+                     for f in np.argsort(-gap, axis=None, kind="stable")[: n * (n - 1)]]
+            i, j = order[0]
+            if (i, j) in done or budget <= 0:
+                break
+            todo = [p for p in order if p not in done][: min(2, budget)]
+            points = []
+            M, Wp = self._screen_points
+            for a, b in todo:
+                _, model, w = self._refine(conf, self._stats[a], self._stats[b],
+                                           (M[a][b], Wp[a, b]))
+                points.append((model, w))
+                done.add((a, b))
+                refined.add((keys[a], keys[b]))
+            budget -= len(todo)
+            self._extend_grid(conf, [m for m, _ in points], np.array([w for _, w in points]))
+        if (i, j) not in done and screen[i, j] > (J[i] - J[j]).max():
+            M, Wp = self._screen_points
+            self._extend_grid(conf, [M[i][j]], Wp[i, j][None])
+            J = np.array([st["grid"].ravel() for st in self._stats])
+        z = int(np.argmax(J[i] - J[j]))
+        n_w = len(conf["W"])
+        return i, j, (conf["models"][z // n_w], conf["W"][z % n_w])
 
     # --- inspection -----------------------------------------------------------------------
     def pair_gap(self, pi1: HistoryPolicy, pi2: HistoryPolicy) -> float:
@@ -499,9 +769,7 @@ class RAPbRL(PbRLBase):
     def probe_points(self) -> tuple[list[np.ndarray], np.ndarray]:
         """The last plan's probe models and weights, plus its pair-specific points."""
         c = self.conf_
-        models = [*c["models"], *[m for m, _ in self._refined]]
-        W = np.vstack([c["W"], *[w[None] for _, w in self._refined]])
-        return models, W
+        return list(c["models"]), np.array(c["W"])
 
     # --- best guess -----------------------------------------------------------------------
     def _best_policy(self) -> HistoryPolicy:
@@ -518,8 +786,14 @@ class RAPbRL(PbRLBase):
 
 
 def _unique(policies: list[HistoryPolicy], starts: np.ndarray) -> list[HistoryPolicy]:
-    seen, out = set(), []
+    tables, first = set(), []  # identical full tables first (cheap), then reachable parts
     for pi in policies:
+        t = b"|".join(a.tobytes() for a in pi.actions)
+        if t not in tables:
+            tables.add(t)
+            first.append(pi)
+    seen, out = set(), []
+    for pi in first:
         key = pi.key(starts)
         if key not in seen:
             seen.add(key)
@@ -538,15 +812,19 @@ def brute_force_pair(agent: RAPbRL, n_models: int = 32, n_weights: int = 32,
     w_hat +- every axis of the ellipsoid and ``n_weights`` random boundary weights; Z also
     holds every point the agent evaluated at that plan (:meth:`RAPbRL.probe_points`), so both
     gaps are maxima over the same finite subset of the sets. Kept: the policies that are the
-    unique optimum at some z in Z, policies equal at every z counting as one (the paper's "can
-    still be optimal", on Z; a tie at z comes from histories that z makes unreachable, where
-    any action is "optimal") and that pass the agent's elimination test. Gap of a pair: max_z V^pi_z - V^pi'_z.
+    unique optimum at some z in Z and pass the agent's elimination test (the paper's "can
+    still be optimal", on Z). Optimal at z means optimal from every history, reachable or
+    not (subgame perfect, :meth:`PathPolicies.subgame_optimal`: the policies the exact
+    planners and the agent's oracles return; a policy optimal only from the start, acting
+    arbitrarily where z makes histories unreachable, is not counted), and policies equal at
+    every z count as one. Gap of a pair: max_z V^pi_z - V^pi'_z.
 
     Returns
     -------
-    dict with ``gap_brute`` (best pair of the brute-force kept set), ``gap_agent`` (the
-    agent's current pair on Z), ``pair_brute`` (indices into the enumeration), ``kept``
-    (bool mask over all policies), ``values`` (n_policies, |Z|), ``policies``.
+    dict with ``gap_brute`` (best pair of the brute-force kept set; 0 if it is empty),
+    ``gap_agent`` (the agent's current pair on Z), ``pair_brute`` (indices into the
+    enumeration, or None), ``kept`` (bool mask over all policies), ``values`` (n_policies,
+    |Z|), ``policies``.
     """
     from riskrl._validation import check_random_state
     from riskrl.planning._traj_brute import (
@@ -572,24 +850,31 @@ def brute_force_pair(agent: RAPbRL, n_models: int = 32, n_weights: int = 32,
                                        agent.trans_.stationary), *agent_models]
     pp = PathPolicies(model.n_states, model.n_actions, model.horizon, emb, int(starts[0]))
     vals = np.concatenate([pp.values(P, W, objective, alpha) for P in models], axis=1)
-    # Policies with the same value at every z are one (equivalent on Z): keep one of each.
-    _, first = np.unique(np.round(vals, 10), axis=0, return_index=True)
-    rep = np.zeros(vals.shape[0], dtype=bool)
-    rep[first] = True
-    best = vals.max(axis=0, keepdims=True)
-    opt = (vals >= best - 1e-9 * np.maximum(1.0, np.abs(best))) & rep[:, None]
-    kept = (opt & (opt.sum(axis=0, keepdims=True) == 1)).any(axis=1)
+    # Optimal at z: optimal from every history (subgame perfect), the policies the exact
+    # planners and the agent's oracles return; the optimum at z must be unique, policies with
+    # the same value at every z counting as one (equivalent on Z), one of each kept.
+    sgp = np.concatenate([pp.subgame_optimal(P, W, objective, alpha) for P in models], axis=1)
+    _, cls = np.unique(np.round(vals, 10), axis=0, return_inverse=True)
+    cls = np.asarray(cls).ravel()
+    lo = np.where(sgp, cls[:, None], cls.size).min(axis=0)
+    hi = np.where(sgp, cls[:, None], -1).max(axis=0)
+    kept = (sgp & (lo == hi)[None, :]).any(axis=1)
+    first = np.zeros_like(kept)
+    first[np.nonzero(kept)[0][np.unique(cls[kept], return_index=True)[1]]] = True
+    kept &= first
     bounds = [agent._bounds({k: v for k, v in conf.items() if k != "W"}, pi)
               for pi in path_policies_on_tree(pp, build_history_tree(FullHistoryEmbedding(emb)))]
     lcb = max(b["lcb"] for b in bounds)
     kept &= np.array([b["ucb"] >= lcb - 1e-9 * max(1.0, abs(lcb)) for b in bounds])
-    kv = vals[kept]
-    gaps = (kv[:, None, :] - kv[None, :, :]).max(-1)
-    i, j = np.unravel_index(int(np.argmax(gaps)), gaps.shape)
     idx = np.nonzero(kept)[0]
+    pair, gap = None, 0.0
+    if idx.size:
+        kv = vals[kept]
+        gaps = (kv[:, None, :] - kv[None, :, :]).max(-1)
+        i, j = np.unravel_index(int(np.argmax(gaps)), gaps.shape)
+        pair, gap = (int(idx[i]), int(idx[j])), float(gaps[i, j])
     pa = PathPolicies(model.n_states, model.n_actions, model.horizon, emb, int(starts[0]),
                       tables=np.stack([pp.table_of(p) for p in agent.pair_]))
     va = np.concatenate([pa.values(P, W, objective, alpha) for P in models], axis=1)
-    return {"gap_brute": float(gaps[i, j]), "gap_agent": float((va[0] - va[1]).max()),
-            "pair_brute": (int(idx[i]), int(idx[j])), "kept": kept, "values": vals,
-            "policies": pp}
+    return {"gap_brute": gap, "gap_agent": float((va[0] - va[1]).max()), "pair_brute": pair,
+            "kept": kept, "values": vals, "policies": pp}

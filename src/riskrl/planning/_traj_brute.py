@@ -108,6 +108,75 @@ class PathPolicies:
             return self.static_values(P, W, 1.0 if a is None else a)
         return self.nested_values(P, W, alpha)
 
+    def _history_ids(self, h: int) -> np.ndarray:
+        """(n_pol, S^h) id of the history each policy is at on each state prefix of length h:
+        the prefix and the policy's own earlier actions along it."""
+        S, A = self.S, self.A
+        prefixes = np.arange(S ** h)
+        key = np.zeros((self.n_policies, S ** h), dtype=np.intp)
+        for t in range(h):
+            key = key * A + self.tables[:, self.offsets[t] + prefixes // S ** (h - t)]
+        return prefixes[None, :] * A ** h + key
+
+    def _best_at_every_history(self, V: np.ndarray, h: int, sense: int,
+                               tol: float) -> np.ndarray:
+        """(n_pol, n_w) mask: V (n_pol, n_w, S^h) is the best (``sense`` +1: the largest, -1:
+        the least) over all policies at the same history, at every prefix."""
+        ids = self._history_ids(h).ravel()
+        n_pol, n_w, n_pre = V.shape
+        flat = sense * V.transpose(0, 2, 1).reshape(-1, n_w)
+        best = np.full((int(ids.max()) + 1, n_w), -np.inf)
+        np.maximum.at(best, ids, flat)
+        best = best[ids].reshape(n_pol, n_pre, n_w).transpose(0, 2, 1)
+        return (sense * V >= best - tol * np.maximum(1.0, np.abs(best))).all(axis=2)
+
+    def subgame_optimal(self, P: np.ndarray, W: np.ndarray, objective: str, alpha: Any,
+                        tol: float = 1e-9) -> np.ndarray:
+        """(n_pol, n_w) mask of the policies optimal from every history (subgame perfect).
+
+        The policies exact backward induction returns: nested, the largest value (Eq. 4) at
+        every history; static, the least expected shortfall E[(b - r)^+ | history] at every
+        history for one optimal budget b of max_b b - min_pi E[(b - r)^+] / alpha (every
+        attainable reward that attains the maximum is tried). A policy optimal only from the
+        start (it acts arbitrarily on histories that P makes unreachable) is not counted.
+        """
+        S, H = self.S, self.H
+        W = np.atleast_2d(W)
+        n_pol, n_w = self.n_policies, W.shape[0]
+        steps = []
+        for h in range(H):
+            prefixes = np.arange(S ** h)
+            s_h = np.full(S ** h, self.start) if h == 0 else prefixes % S
+            steps.append(P[h][s_h[None, :], self.tables[:, self.offsets[h] + prefixes]])
+        r = np.einsum("pnd,wd->pwn", self.features, W)                 # (n_pol, n_w, S^H)
+        if objective != "static":
+            ok = np.ones((n_pol, n_w), dtype=bool)
+            V = r
+            for h in range(H - 1, -1, -1):
+                V = risk_backup(V.reshape(n_pol, n_w, S ** h, S), steps[h][:, None], alpha)
+                ok &= self._best_at_every_history(V, h, +1, tol)
+            return ok
+        a = as_alpha(alpha)
+        a = 1.0 if a is None else a
+        prob = self.path_probabilities(P)                               # (n_pol, S^H)
+        pairs = []  # (weight index, optimal budget)
+        for j in range(n_w):
+            b = np.unique(r[:, j])
+            G = np.einsum("pn,pnb->pb", prob, np.maximum(b[None, None, :] - r[:, j, :, None],
+                                                         0.0)).min(axis=0)
+            F = b - G / a
+            best = F.max()
+            pairs += [(j, x) for x in b[F >= best - tol * max(1.0, abs(best))]]
+        col = np.array([j for j, _ in pairs])
+        C = np.maximum(np.array([x for _, x in pairs])[None, :, None] - r[:, col], 0.0)
+        ok_pairs = np.ones((n_pol, len(pairs)), dtype=bool)
+        for h in range(H - 1, -1, -1):
+            C = np.einsum("pwks,pks->pwk", C.reshape(n_pol, len(pairs), S ** h, S), steps[h])
+            ok_pairs &= self._best_at_every_history(C, h, -1, tol)
+        ok = np.zeros((n_pol, n_w), dtype=bool)
+        np.logical_or.at(ok.T, col, ok_pairs.T)
+        return ok
+
     def table_of(self, policy: Any) -> np.ndarray:
         """The path-policy table (n_positions,) of a HistoryPolicy (or plan)."""
         policy = getattr(policy, "policy", policy)

@@ -33,8 +33,9 @@ from riskrl.planning._traj_tree import (
     risk_backup,
 )
 
-__all__ = ["solve_nested", "eval_nested", "solve_shortfall", "eval_shortfall",
-           "maximize_budget", "leaf_distribution", "nested_leaf_weights"]
+__all__ = ["solve_nested", "eval_nested", "eval_nested_models", "solve_shortfall",
+           "eval_shortfall", "maximize_budget", "leaf_distribution", "leaf_distribution_models",
+           "nested_leaf_weights", "nested_leaf_weights_models"]
 
 _CHUNK = 3_000_000  # elements of the largest per-level array in one budget chunk
 
@@ -127,6 +128,46 @@ def eval_nested(dag: PolicyDAG, P: np.ndarray, mu: np.ndarray, leaf_values: np.n
     return value, mass.sum(-1)
 
 
+def eval_nested_models(dag: PolicyDAG, Ps: np.ndarray, mu: np.ndarray, leaf_values: np.ndarray,
+                       risk: Any) -> np.ndarray:
+    """Nested values of a fixed policy under several concrete models Ps (n_P, H, S, A, S)
+    for m leaf-value vectors (m, n'_H), or (n_P, m, n'_H) per model, at once: (n_P, m)."""
+    S = dag.tree.n_states
+    n_P, m, n_leaves = Ps.shape[0], leaf_values.shape[-2], leaf_values.shape[-1]
+    lv = leaf_values if leaf_values.ndim == 3 else leaf_values[None]
+    V = np.broadcast_to(lv[..., None], (n_P, m, n_leaves, S))
+    s_idx = np.arange(S)[None, :]
+    for h in range(dag.tree.horizon - 1, -1, -1):
+        p = Ps[:, h][:, s_idx, dag.actions[h]]                     # (n_P, n'_h, S, S')
+        V = risk_backup(V[:, :, dag.child[h]], p[:, None], risk)   # (n_P, m, n'_h, S)
+    return risk_backup(V[:, :, 0, :], mu, risk)
+
+
+def nested_leaf_weights_models(dag: PolicyDAG, Ps: np.ndarray, mu: np.ndarray,
+                               leaf_values: np.ndarray, risk: Any) -> np.ndarray:
+    """Envelope mass of each leaf (n_P, n'_H) under each concrete model of Ps (n_P, H, S, A,
+    S) at one leaf-value vector (n'_H,) (:func:`eval_nested` with ``return_weights``)."""
+    S = dag.tree.n_states
+    n_P = Ps.shape[0]
+    V = np.broadcast_to(leaf_values[None, :, None], (n_P, leaf_values.shape[0], S))
+    s_idx = np.arange(S)[None, :]
+    kept = []
+    for h in range(dag.tree.horizon - 1, -1, -1):
+        p = Ps[:, h][:, s_idx, dag.actions[h]]                     # (n_P, n'_h, S, S')
+        V, q = risk_backup(V[:, dag.child[h]], p, risk, return_weights=True)
+        kept.append(q)
+    _, q0 = risk_backup(V[:, 0, :], mu, risk, return_weights=True)
+    kept.reverse()
+    mass = q0[:, None, :]                                         # (n_P, 1, S)
+    for h in range(dag.tree.horizon):
+        contrib = (mass[..., None] * kept[h]).reshape(-1, S)       # (n_P * n'_h * S, S')
+        n_next = dag.index[h + 1].shape[0]
+        flat = (dag.child[h].ravel()[None, :] + n_next * np.arange(n_P)[:, None]).ravel()
+        mass = np.stack([np.bincount(flat, weights=contrib[:, s2], minlength=n_P * n_next)
+                         for s2 in range(S)], axis=1).reshape(n_P, n_next, S)
+    return mass.sum(-1)
+
+
 def nested_leaf_weights(dag: PolicyDAG, P: np.ndarray, mu: np.ndarray, leaf_values: np.ndarray,
                         risk: Any) -> np.ndarray:
     """Envelope mass of each leaf (m, n'_H) at the given leaf values (no confidence set)."""
@@ -145,7 +186,8 @@ def solve_shortfall(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, leaf_rewar
 
     ``sense=+1`` is optimism for the value: the least expected shortfall over the ball.
     ``kernels`` (per-node next-state distributions, as :func:`solve_nested` returns them)
-    replace ``P`` and ``radius`` when given.
+    replace ``P`` and ``radius`` when given. ``leaf_rewards`` is (n_H,), or (n_b, n_H): one
+    reward vector per budget (many weights in one pass).
 
     Returns
     -------
@@ -159,7 +201,9 @@ def solve_shortfall(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, leaf_rewar
     Gs, acts = [], []
     for start in range(0, budgets.size, step):
         b = budgets[start:start + step]
-        C = np.maximum(b[:, None] - leaf_rewards[None, :], 0.0)
+        rows = leaf_rewards[None, :] if leaf_rewards.ndim == 1 else \
+            leaf_rewards[start:start + step]
+        C = np.maximum(b[:, None] - rows, 0.0)
         C = np.broadcast_to(C[:, :, None], C.shape + (S,))
         actions: list[np.ndarray] = [None] * tree.horizon  # type: ignore[list-item]
         for h in range(tree.horizon - 1, -1, -1):
@@ -303,6 +347,22 @@ def leaf_distribution(dag: PolicyDAG, P: np.ndarray, mu: np.ndarray) -> np.ndarr
     return mass.sum(axis=1)
 
 
+def leaf_distribution_models(dag: PolicyDAG, Ps: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Leaf probabilities (n_P, n'_H) of a policy's sub-DAG under several concrete models."""
+    S = dag.tree.n_states
+    n_P = Ps.shape[0]
+    mass = np.broadcast_to(np.asarray(mu, dtype=np.float64), (n_P, 1, S))
+    s_idx = np.arange(S)[None, :]
+    for h in range(dag.tree.horizon):
+        contrib = mass[..., None] * Ps[:, h][:, s_idx, dag.actions[h]]  # (n_P, n'_h, S, S')
+        n_next = dag.index[h + 1].shape[0]
+        flat = (dag.child[h].ravel()[None, :] + n_next * np.arange(n_P)[:, None]).ravel()
+        c = contrib.reshape(-1, S)
+        mass = np.stack([np.bincount(flat, weights=c[:, s2], minlength=n_P * n_next)
+                         for s2 in range(S)], axis=1).reshape(n_P, n_next, S)
+    return mass.sum(axis=-1)
+
+
 def leaf_distribution_full(tree: HistoryTree, kernels: list, mu: np.ndarray,
                            actions: list) -> np.ndarray:
     """Leaf probabilities (n_H,) of a full-tree policy under per-node kernels (n_h, S, A, S)."""
@@ -430,13 +490,14 @@ def dag_kernel_average(dag: PolicyDAG, P: np.ndarray, mu: np.ndarray, leaf_value
     num = np.zeros((H, S, A, S))
     den = np.zeros((H, S, A))
     mass = np.asarray(mu, dtype=np.float64)[None, :]
-    s_idx = np.broadcast_to(np.arange(S), mass.shape)
     for h in range(H):
         a = dag.actions[h]
-        s_idx = np.broadcast_to(np.arange(S), a.shape)
-        np.add.at(den[h], (s_idx.ravel(), a.ravel()), mass.ravel())
-        np.add.at(num[h], (s_idx.ravel(), a.ravel()), (mass[..., None] * qs[h]).reshape(-1, S))
+        sa = (np.arange(S)[None, :] * A + a).ravel()                # (s, a) cell of each node
         contrib = (mass[..., None] * qs[h]).reshape(-1, S)
+        den[h] = np.bincount(sa, weights=mass.ravel(), minlength=S * A).reshape(S, A)
+        for s2 in range(S):
+            num[h, :, :, s2] = np.bincount(sa, weights=contrib[:, s2],
+                                           minlength=S * A).reshape(S, A)
         flat = dag.child[h].ravel()
         n_next = dag.index[h + 1].shape[0]
         mass = np.stack([np.bincount(flat, weights=contrib[:, s2], minlength=n_next)
