@@ -1,4 +1,5 @@
-"""``riskrl reproduce <name> --quick`` for every registered reproduction whose module exists.
+"""``riskrl reproduce <name> --quick`` for the registered reproductions whose module exists
+(the RA-UCB ones run in-process in test_ra_ucb_reproductions.py).
 
 Each run must write at least one PNG, ``results.parquet`` and a table file. A reproduction
 whose module is not written yet is skipped with that reason.
@@ -38,8 +39,14 @@ def test_registry_contract():
         get_reproduction("ra-ucb-navigatoin")
 
 
+# The RA-UCB reproductions run their quick forms in-process in test_ra_ucb_reproductions.py
+# (which checks every file and re-derives the table's numbers); the CLI path is the same
+# registry lookup for every name, so it is exercised here on the others only.
+IN_PROCESS = {"ra-ucb-navigation", "ra-ucb-forex"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(REPRODUCTIONS))
+@pytest.mark.parametrize("name", sorted(set(REPRODUCTIONS) - IN_PROCESS))
 def test_reproduce_quick(name, tmp_path):
     if not reproduction_available(name):
         pytest.skip(f"reproduction {name!r}: module {REPRODUCTIONS[name]} is not written yet")
