@@ -16,9 +16,9 @@ right-hand columns stream at 8-10 GB/s (OpenBLAS's small-N dgemm), which made th
 1.5-2x slower than its memory-traffic floor.
 
 A new center appends one row (its kernel to the R kept next states), new next states append
-columns (their kernel to the group's centers). Both dimensions grow by doubling, with the old
-contents copied once; only the written part of a block is ever touched, so the resident memory
-is the used part even when the capacity is larger.
+columns (their kernel to the group's centers). Capacities are reserved generously (up to about
+1 GiB of address space per block, doubling beyond) so that blocks are rarely copied; only the
+written rows of a block become resident memory.
 """
 
 from __future__ import annotations

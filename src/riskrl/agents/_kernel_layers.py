@@ -73,8 +73,8 @@ def export_state(agent: Any) -> None:
         cl.append(np.full(n, h))
         al.append(layer.alpha)
         for g, group in enumerate(layer.groups):  # the inverse factors F_i^-1 of quad_terms
-            for Finv, coef in group.inverse_terms_export():
-                fac.append(Finv.ravel(order="F"))
+            for Finv, coef in group.inverse_terms():
+                fac.append(np.asfortranarray(Finv).ravel(order="F"))
                 meta.append([h, g, Finv.shape[0], coef])
     d = agent._raw[2]
     agent.centers_ = np.concatenate(c) if c else np.zeros((0, d))
@@ -134,9 +134,6 @@ class LoadedGroup:
         return quad_terms(self._inverse, Kc, overwrite)
 
     def inverse_terms(self) -> list:
-        return self._inverse
-
-    def inverse_terms_export(self) -> list:
         return self._inverse
 
 

@@ -24,8 +24,9 @@ variance at every cached next state (the variance is tracked, never recomputed: 
 :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
 for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
 (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
-states and n centers, plus O(H t^2 / A) for the solves. With ``n_jobs=2`` the products are
-split in two column halves on two threads (numpy releases the GIL in them).
+states and n centers, plus O(H t^2 / A) for the solves. With ``n_jobs=2`` the products run
+on two threads (column halves of a one-row pass, one row each of a two-row pass; numpy
+releases the GIL in them).
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
@@ -337,12 +338,7 @@ class KernelOVI(BaseAgent):
             rows = layer.rows
             out = stream_matmul(R, lambda s, e: self._kernel(rows[s:e], Xn), W)
             out = np.ascontiguousarray(out.T)  # (A + updates, R): fast reductions over actions
-            R0 = layer.R_old
-            for j, (a, coef) in enumerate(targets):
-                c = out[A + j, :R0]
-                c *= c
-                c *= coef
-                layer.s2[a, :R0] += c
+            _apply_variance_updates(layer, out[A:], targets)
             mu, s2 = out[:A], layer.s2[:, :R]
         elif self._delta:  # every_episode, block-diagonal: one kernel block per action
             mu, s2 = self._fresh_mu_s2(layer.rows[:R], nxt)
@@ -365,7 +361,7 @@ class KernelOVI(BaseAgent):
     def _cached_mu_s2(self, layer: _Layer, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
         """mu (A, R) at the kept next states from the cache, one streamed pass per group, and
         the tracked variances updated by the rank-one terms of step h + 1's new centers."""
-        KA, A, R, R0 = self.action_kernel_, self.n_actions_, layer.R, layer.R_old
+        KA, A, R = self.action_kernel_, self.n_actions_, layer.R
         updates: dict[int, list] = {}
         for g, v, coef in nxt.pending:
             updates.setdefault(g, []).append((v, coef))
@@ -381,11 +377,7 @@ class KernelOVI(BaseAgent):
                     targets.append((a, coef))
             out = layer.cache.products(g, np.vstack(W) if len(W) > 1 else W[0], self._pool)
             mu[acts] = out[: len(acts)]
-            for j, (a, coef) in enumerate(targets):
-                c = out[len(acts) + j, :R0]
-                c *= c
-                c *= coef
-                layer.s2[a, :R0] += c
+            _apply_variance_updates(layer, out[len(acts):], targets)
         return mu, layer.s2[:, :R]
 
     def _fresh_mu_s2(self, rows: np.ndarray, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
@@ -568,3 +560,14 @@ class KernelOVI(BaseAgent):
 
     def _after_load(self) -> None:
         restore_state(self)
+
+
+def _apply_variance_updates(layer: _Layer, products: np.ndarray, targets: list) -> None:
+    """``s2[a] += coef * (k . v)^2`` at the next states that were cached before this episode,
+    for the rows ``products[j] = k . v_j`` and ``targets[j] = (a, coef)`` (products destroyed)."""
+    R0 = layer.R_old
+    for c, (a, coef) in zip(products, targets, strict=True):
+        c = c[:R0]
+        c *= c
+        c *= coef
+        layer.s2[a, :R0] += c

@@ -161,16 +161,9 @@ class ExactGroup:
         """alpha = (K + lam I)^-1 y."""
         return self.chol.solve(y)
 
-    def terms(self) -> list[tuple[np.ndarray, float]]:
-        """q(k_c) = sum_i c_i ||F_i^-1 k_c||^2: here [(chol(K + lam I), 1)]."""
-        return [(self.chol.factor(), 1.0)] if self.n_centers else []
-
-    def inverse_terms_export(self) -> list[tuple[np.ndarray, float]]:
-        """:meth:`inverse_terms` as contiguous arrays (what ``save`` writes)."""
-        return [(np.asfortranarray(F), c) for F, c in self.inverse_terms()]
-
     def inverse_terms(self) -> list[tuple[np.ndarray, float]]:
-        """As :meth:`terms` with the inverse factors F_i^-1."""
+        """q(k_c) = sum_i c_i ||F_i^-1 k_c||^2 as ``[(F_i^-1, c_i)]``: here
+        [(chol(K + lam I)^-1, 1)]."""
         return [(self.chol.Finv, 1.0)] if self.n_centers else []
 
     def quad(self, Kc: np.ndarray, overwrite: bool = False) -> np.ndarray:
@@ -281,23 +274,14 @@ class NystromGroup:
             return np.zeros(0)
         return self._b_solve(self.S[:M, :M] @ self.K.solve(y))
 
-    def terms(self) -> list[tuple[np.ndarray, float]]:
-        """q(k_c) = ||chol(K_UU)^-1 k_c||^2 - lam ||chol(B)^-1 k_c||^2."""
-        if self.n_centers == 0:
-            return []
-        return [(self.K.factor(), 1.0), (self._b_factor(), -self.lam)]
-
     def inverse_terms(self) -> list[tuple[np.ndarray, float]]:
-        """As :meth:`terms` with the inverse factors."""
+        """q(k_c) = ||chol(K_UU)^-1 k_c||^2 - lam ||chol(B)^-1 k_c||^2 as
+        ``[(F_i^-1, c_i)]``."""
         if self.n_centers == 0:
             return []
         if self._B_inv is None:
             self._B_inv = inverse_factor(self._b_factor())
         return [(self.K.Finv, 1.0), (self._B_inv, -self.lam)]
-
-    def inverse_terms_export(self) -> list[tuple[np.ndarray, float]]:
-        """:meth:`inverse_terms` as contiguous arrays (what ``save`` writes)."""
-        return [(np.asfortranarray(F), c) for F, c in self.inverse_terms()]
 
     def quad(self, Kc: np.ndarray, overwrite: bool = False) -> np.ndarray:
         """q(k_c) = k_c^T K_UU^-1 k_c - lam k_c^T B^-1 k_c for each row of ``Kc``."""
