@@ -48,3 +48,61 @@ def test_releases_the_gil():
     while th.is_alive():
         count += 1
     assert time.perf_counter() - t0 > 0.02 and count > 1000
+
+
+# --- rows_product: W @ B in one pass over B (accumulated dgemm over panels of rows) ---------
+
+@pytest.mark.parametrize("k, n, R", [(1, 1, 1), (1, 7, 33), (2, 3, 5), (2, 8, 64),
+                                     (2, 19, 1000), (3, 257, 130), (5, 40, 7)])
+def test_rows_product_equals_matmul(k, n, R):
+    rng = np.random.default_rng(k * 1000 + n)
+    buf = rng.normal(size=(n + 3, R + 11))  # a leading block of a larger buffer, as the cache
+    B = buf[:n, :R]
+    W = rng.normal(size=(k, n))
+    want = np.einsum("kn,nr->kr", W, B)  # an independent summation order
+    got = _blas.rows_product(W, B)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13 * (np.abs(W) @ np.abs(B)).max())
+    np.testing.assert_array_equal(_blas.rows_product(W, B), got)  # deterministic
+    out = np.full((k, R + 4), np.nan)  # a column slice of a larger output
+    _blas.rows_product(W, B, out[:, 2:R + 2])
+    np.testing.assert_array_equal(out[:, 2:R + 2], got)
+    assert np.isnan(out[:, :2]).all() and np.isnan(out[:, R + 2:]).all()
+
+
+def test_rows_product_panels_accumulate_exactly():
+    """With integer data every sum is exact: any wrong panel offset, stride or beta shows."""
+    rng = np.random.default_rng(3)
+    n = 4 * _blas.PANEL_ROWS + 3  # whole panels and a ragged last one
+    B = rng.integers(-8, 9, size=(n, 301)).astype(np.float64)
+    W = rng.integers(-8, 9, size=(2, n)).astype(np.float64)
+    out = np.full((2, 301), 1e300)  # beta = 0 on the first panel: old contents are ignored
+    np.testing.assert_array_equal(_blas.rows_product(W, B, out), W.astype(int) @ B.astype(int))
+
+
+def test_rows_product_fallbacks_and_checks(monkeypatch):
+    rng = np.random.default_rng(4)
+    W, B = rng.normal(size=(2, 30)), rng.normal(size=(30, 50))
+    fast = _blas.rows_product(W, B)
+    tol = dict(rtol=1e-13, atol=1e-13 * (np.abs(W) @ np.abs(B)).max())  # (cancellation)
+    np.testing.assert_allclose(_blas.rows_product(np.asfortranarray(W), B), fast, **tol)
+    np.testing.assert_allclose(_blas.rows_product(W, np.asfortranarray(B)), fast, **tol)
+    np.testing.assert_array_equal(_blas.rows_product(W[:, :0], B[:0]), np.zeros((2, 50)))
+    monkeypatch.setattr(_blas, "_cblas_dgemm", lambda: None)
+    np.testing.assert_allclose(_blas.rows_product(W, B), fast, **tol)
+    with pytest.raises(ValueError, match="W has 30 columns but B has 29 rows"):
+        _blas.rows_product(W, B[:29])
+    with pytest.raises(ValueError, match=r"out must have shape \(2, 50\)"):
+        _blas.rows_product(W, B, np.empty((2, 49)))
+
+
+@pytest.mark.skipif(not _blas.nogil_available(), reason="numpy's OpenBLAS symbol not found")
+def test_rows_product_releases_the_gil():
+    rng = np.random.default_rng(5)
+    W, B = rng.normal(size=(2, 2000)), rng.normal(size=(2000, 20000))
+    th = threading.Thread(target=_blas.rows_product, args=(W, B))
+    count = 0
+    th.start()
+    t0 = time.perf_counter()
+    while th.is_alive():
+        count += 1
+    assert time.perf_counter() - t0 > 0.01 and count > 1000

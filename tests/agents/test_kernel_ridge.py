@@ -4,6 +4,7 @@ linear algebra (riskrl.agents._kernel_ridge)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from riskrl.agents._kernel_ridge import ExactGroup, _Cholesky, quad_terms
 from riskrl.agents._kernels import StateKernel
@@ -58,3 +59,21 @@ def test_exact_group_variance_and_update_match_gp_formulas():
     y = np.sin(X[:, 0])
     np.testing.assert_allclose(group.coefficients(y), np.linalg.solve(K + lam * np.eye(30), y),
                                rtol=1e-10)
+
+
+@pytest.mark.parametrize("n, p, d", [(1, 1, 1), (50000, 1, 2), (1, 40, 2), (50, 800, 2),
+                                     (33, 17, 5)])
+def test_rbf_kernel_matches_the_pairwise_formula(n, p, d):
+    """The augmented product (feature-major work arrays, reused per thread) against
+    exp(-|a - b|^2 / 2) summed coordinate by coordinate, also written into a given view."""
+    rng = np.random.default_rng(n + p + d)
+    A, B = 3 * rng.random((n, d)), 3 * rng.random((p, d)) + 1
+    kern = StateKernel("rbf", 0.7)
+    As, Bs = kern.scale(A), kern.scale(B)
+    want = np.exp(-0.5 * sum((As[:, None, j] - Bs[None, :, j]) ** 2 for j in range(d)))
+    np.testing.assert_allclose(kern(As, Bs), want, rtol=1e-13, atol=1e-300)
+    buf = np.full((p + 1, n * p + 2), np.nan)
+    view = buf[0, 1:n * p + 1].reshape(n, p)
+    assert kern(As, Bs, out=view) is view
+    np.testing.assert_allclose(view, want, rtol=1e-13, atol=1e-300)
+    assert np.isnan(buf[0, 0]) and np.isnan(buf[0, n * p + 1]) and np.isnan(buf[1:]).all()

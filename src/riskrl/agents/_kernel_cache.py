@@ -6,14 +6,15 @@ per action for the delta action kernel). Block g is stored *centers x next state
 (C order), so that everything the backward pass needs from it is a row-vector product that
 reads the block once, front to back::
 
-    mu_a(x')  = alpha_g . block_g[:, x']         (one gemv per group, per episode)
+    mu_a(x')  = alpha_g . block_g[:, x']         (every group, every episode)
     c(x')     = v . block_g[:, x']               (the rank-one variance update of a new center)
 
-Measured here (OpenBLAS 0.3.31, one thread, 50,000 next states x 250 centers): a row-vector
-product over a block stored this way streams at 15-16 GB/s, the speed of a plain numpy sum;
-the same numbers from a (next states x centers) layout with all actions' coefficients as the
-right-hand columns stream at 8-10 GB/s (OpenBLAS's small-N dgemm), which made the solver
-1.5-2x slower than its memory-traffic floor.
+and both rows of the group that received a new center come from the same single pass
+(``dgemm`` accumulated over panels of eight block rows, :func:`riskrl.agents._blas.rows_product`).
+Measured here (OpenBLAS 0.3.31, one thread, 50,000 next states x 1000 centers) that streams
+the block at the speed of a plain numpy sum for one row and two alike (13-15 GB/s), where
+numpy's ``W @ block`` for two rows (a small-M dgemm that packs the block) reaches 7-10 GB/s,
+and a (next states x centers) layout with the coefficients as right-hand columns 8-10 GB/s.
 
 A new center appends one row (its kernel to the R kept next states), new next states append
 columns (their kernel to the group's centers). Capacities are reserved generously (up to about
@@ -26,6 +27,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
+from ._blas import rows_product
 
 __all__ = ["KernelCache", "SPLIT_MIN_STATES"]
 
@@ -91,9 +94,17 @@ class KernelCache:
             self.blocks[k] = new
 
     def add_center(self, g: int, column: np.ndarray) -> None:
-        """Append the kernel between the ``R`` kept next states and a new center of group g."""
-        self.blocks[g][self.n[g], : self.R] = column
+        """Append the kernel between the ``R`` kept next states and a new center of group g
+        (``column`` may be the view :meth:`next_row` returned, already filled: no copy)."""
+        row = self.blocks[g][self.n[g], : self.R]
+        if not np.shares_memory(row, column):
+            row[:] = column.reshape(-1)
         self.n[g] += 1
+
+    def next_row(self, g: int) -> np.ndarray:
+        """The (R, 1) view of the row the next center of group g will take (to be written in
+        place, then committed with :meth:`add_center`)."""
+        return self.blocks[g][self.n[g], : self.R].reshape(self.R, 1)
 
     def add_states(self, per_group: list[np.ndarray]) -> None:
         """Append next states: ``per_group[g]`` is their kernel to group g's centers,
@@ -105,31 +116,25 @@ class KernelCache:
                 self.blocks[g][: self.n[g], R0:R1] = Kg.T
         self.R = R1
 
-    def products(self, g: int, W: np.ndarray, pool: Any = None) -> np.ndarray:
-        """``W @ block_g`` for W of shape (k, n_g): shape (k, R).
+    def products(self, g: int, W: np.ndarray, pool: Any = None,
+                 out: np.ndarray | None = None) -> np.ndarray:
+        """``W @ block_g`` for W of shape (k, n_g): shape (k, R) (into ``out`` if given).
 
-        For k = 1 a row-vector product (gemv) that streams the block at bandwidth speed; for
-        k > 1 on one thread, small products over column chunks of about 2 MiB (8-9 GB/s
-        here). With a thread pool, one output row per thread as a gemv over the whole block
-        (two threads reading the same block together reach 15-16 GB/s here), or for k = 1
-        the two column halves (split at a multiple of 64 columns: the same arithmetic per
-        entry). The k > 1 forms round differently (gemm vs gemv), so results with and without
-        a pool agree to about 1e-15 relative, and bit for bit for a given ``n_jobs``.
+        One pass over the block for all k rows: ``dgemm`` accumulated over panels of a few
+        block rows (:func:`riskrl.agents._blas.rows_product`), which streams the block at the
+        speed of a numpy sum for k = 1 and k = 2 alike. With a thread pool the columns are
+        split in two halves (at a multiple of 64 columns), one per thread. Splitting the
+        columns can change the rounding of the BLAS kernel at the seam, so results with and
+        without a pool agree to about 1e-15 relative, and bit for bit for a given ``n_jobs``.
         """
         block = self.blocks[g][: self.n[g], : self.R]
-        k, R = W.shape[0], self.R
-        out = np.empty((k, R))
+        W = np.ascontiguousarray(W, dtype=np.float64).reshape(-1, self.n[g])
+        R = self.R
+        if out is None:
+            out = np.empty((W.shape[0], R))
         if pool is None or R < SPLIT_MIN_STATES:
-            if k == 1:
-                np.matmul(W[0], block, out=out[0])
-            else:  # column chunks of about 2 MiB (few calls; a small dgemm each)
-                step = max(256, (1 << 21) // max(8 * block.shape[0], 1))
-                for s in range(0, R, step):
-                    np.matmul(W, block[:, s:s + step], out=out[:, s:s + step])
-        elif k == 1:
-            half = (R // 2) // 64 * 64
-            list(pool.map(lambda se: np.matmul(W[0], block[:, se[0]:se[1]],
-                                               out=out[0, se[0]:se[1]]), ((0, half), (half, R))))
-        else:
-            list(pool.map(lambda j: np.matmul(W[j], block, out=out[j]), range(k)))
+            return rows_product(W, block, out)
+        half = (R // 2) // 64 * 64
+        list(pool.map(lambda se: rows_product(W, block[:, se[0]:se[1]], out[:, se[0]:se[1]]),
+                      ((0, half), (half, R))))
         return out

@@ -217,8 +217,8 @@ class KernelOVI(BaseAgent):
                 layer.add_center(xs, raw, a, g)
                 prev = layers[h - 1] if h else None
                 if prev is not None and self._reserve(prev, g, prev.R):
-                    col = self._kernel(prev.rows[: prev.R], xs[None])[:, 0]
-                    prev.cache.add_center(g, col)
+                    row = prev.cache.next_row(g)  # the kernel written straight into the cache
+                    prev.cache.add_center(g, self._kernel(prev.rows[: prev.R], xs[None], out=row))
                 new.append(h)
         if self._resample() != "once":
             return  # every_episode: the backward pass draws the samples
@@ -351,12 +351,22 @@ class KernelOVI(BaseAgent):
                 Kx = self._kernel(layer.rows[s:e], Xn)
                 mu[:, s:e] = (Kx @ nxt.W_mu).T
                 s2[:, s:e] = self._fresh_s2(nxt, Kx)
-        q = np.maximum(s2, 0.0)  # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
-        q /= self.lam_
+        q = np.maximum(s2, 0.0, out=self._scratch("q", s2.shape))
+        q /= self.lam_  # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
         np.sqrt(q, out=q)
         q *= self.beta
         q += mu
         return np.clip(q.max(axis=0), self.clip_[0, h + 1], self.clip_[1, h + 1])
+
+    def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A work array of the backward pass, reused across steps and episodes (fresh large
+        arrays cost page faults at every call). Main thread only."""
+        size = int(np.prod(shape))
+        bufs = self.__dict__.setdefault("_bufs", {})
+        buf = bufs.get(name)
+        if buf is None or buf.size < size:
+            buf = bufs[name] = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
+        return buf[:size].reshape(shape)
 
     def _cached_mu_s2(self, layer: _Layer, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
         """mu (A, R) at the kept next states from the cache, one streamed pass per group, and
@@ -365,9 +375,10 @@ class KernelOVI(BaseAgent):
         updates: dict[int, list] = {}
         for g, v, coef in nxt.pending:
             updates.setdefault(g, []).append((v, coef))
-        mu = np.zeros((A, R))
+        mu = self._scratch("mu", (A, R))
         for g, acts in enumerate(self._group_actions):
             if layer.cache.n[g] == 0:
+                mu[acts] = 0.0
                 continue
             idx = nxt.idx(g)
             W, targets = [nxt.alpha[idx][None] if self._delta else nxt.W_mu[idx].T], []
@@ -375,7 +386,8 @@ class KernelOVI(BaseAgent):
                 for a in acts:
                     W.append((v if self._delta else v * KA[a, nxt.ac[idx]])[None])
                     targets.append((a, coef))
-            out = layer.cache.products(g, np.vstack(W) if len(W) > 1 else W[0], self._pool)
+            W = np.vstack(W) if len(W) > 1 else W[0]
+            out = layer.cache.products(g, W, self._pool, self._scratch("products", (len(W), R)))
             mu[acts] = out[: len(acts)]
             _apply_variance_updates(layer, out[len(acts):], targets)
         return mu, layer.s2[:, :R]

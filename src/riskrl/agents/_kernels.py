@@ -83,6 +83,26 @@ class StateKernel:
             buf = self._local.buf = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
         return buf[:size].reshape(shape)
 
+    def _augment(self, X: np.ndarray, c: np.ndarray, side: str) -> np.ndarray:
+        """``[X - c; -|X - c|^2 / 2; 1]`` (side "a") or ``[X - c; 1; -|X - c|^2 / 2]`` (side
+        "b"), feature-major (d + 2, n), in a reused work array of the calling thread."""
+        n, d = X.shape
+        key = "aug_" + side
+        buf = getattr(self._local, key, None)
+        if buf is None or buf.size < (d + 2) * n:
+            buf = np.empty(max((d + 2) * n, 2 * (0 if buf is None else buf.size)))
+            setattr(self._local, key, buf)
+        T = buf[: (d + 2) * n].reshape(d + 2, n)
+        np.subtract(X.T, c[:, None], out=T[:d])
+        sq, one = (T[d], T[d + 1]) if side == "a" else (T[d + 1], T[d])
+        np.multiply(T[0], T[0], out=sq)
+        for j in range(1, d):  # (the row of ones is the temporary: no fresh pages)
+            np.multiply(T[j], T[j], out=one)
+            sq += one
+        sq *= -0.5
+        one.fill(1.0)
+        return T
+
     def scale(self, X: np.ndarray) -> np.ndarray:
         """Inputs divided by the length scale (identity for "onehot"), float64 (n, d)."""
         X = np.asarray(X, dtype=np.float64)
@@ -108,13 +128,12 @@ class StateKernel:
         if self.name == "rbf":
             # exp([a, -|a|^2/2, 1] . [b, 1, -|b|^2/2]) = exp(-|a - b|^2 / 2): one product and
             # one exp pass; centred on B's mean so that the cancellation error stays ~1e-15.
-            c = B.mean(axis=0) if len(B) else 0.0
-            A, B = A - c, B - c
-            Aa = np.empty((n, A.shape[1] + 2))
-            Aa[:, :-2], Aa[:, -2], Aa[:, -1] = A, -0.5 * np.einsum("ij,ij->i", A, A), 1.0
-            Ba = np.empty((p, B.shape[1] + 2))
-            Ba[:, :-2], Ba[:, -2], Ba[:, -1] = B, 1.0, -0.5 * np.einsum("ij,ij->i", B, B)
-            np.matmul(Aa, Ba.T, out=out)
+            # The augmented inputs are built feature-major (d + 2, n), so that every pass runs
+            # along the long axis (row-major (n, 2) arithmetic costs a loop per row in numpy).
+            c = B.mean(axis=0) if len(B) else np.zeros(A.shape[1])
+            Aa = self._augment(A, c, "a")
+            Ba = self._augment(B, c, "b")
+            np.matmul(Aa.T, Ba, out=out)
             return np.exp(out, out=out)
         _sqdist(A, B, out, self._scratch(out.shape) if A.shape[1] > 1 else None)
         np.sqrt(out, out=out)
