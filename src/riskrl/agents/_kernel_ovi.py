@@ -17,16 +17,16 @@ regression centers of step h + 1 never changes; it is cached, one block per acti
 step h + 1 stored centers x next states (:mod:`riskrl.agents._kernel_cache`), and each
 episode only appends one row (the new center) and m columns (its next states) per step. What
 does change every episode are the coefficients (the targets move with V_{h+1}), so the exact
-method must read the whole cache once per episode: per block one streamed row-vector product
+method must read the whole cache once per episode: per block one streamed product
 ``alpha_g @ block_g`` gives mu of the block's actions and, for the block that received the
-new data point, a second row in the same pass gives the rank-one change of the posterior
-variance at every cached next state (the variance is tracked, never recomputed: see
+new data point, a second row computed in the same pass (a dgemm accumulated over panels of a
+few block rows, :func:`riskrl.agents._blas.rows_product`) gives the rank-one change of the
+posterior variance at every cached next state (the variance is tracked, never recomputed: see
 :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
 for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
 (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
 states and n centers, plus O(H t^2 / A) for the solves. With ``n_jobs=2`` the products run
-on two threads (column halves of a one-row pass, one row each of a two-row pass; numpy
-releases the GIL in them).
+on two threads, one column half of the block each (the BLAS calls release the GIL).
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
