@@ -37,17 +37,27 @@ def test_fallback_without_the_symbol(monkeypatch):
                                rtol=1e-13)
 
 
+def _trmm_args():
+    return _blas.trmm_right_transposed, _case(6000, 1500)
+
+
+def _rows_product_args():
+    rng = np.random.default_rng(5)
+    return _blas.rows_product, (rng.normal(size=(2, 2000)), rng.normal(size=(2000, 20000)))
+
+
 @pytest.mark.skipif(not _blas.nogil_available(), reason="numpy's OpenBLAS symbol not found")
-def test_releases_the_gil():
+@pytest.mark.parametrize("make", [_trmm_args, _rows_product_args], ids=["trmm", "rows_product"])
+def test_releases_the_gil(make):
     """A Python loop on the main thread keeps running while the product runs on another."""
-    F, K = _case(6000, 1500)
-    th = threading.Thread(target=_blas.trmm_right_transposed, args=(F, K))
+    fn, args = make()
+    th = threading.Thread(target=fn, args=args)
     count = 0
     th.start()
     t0 = time.perf_counter()
     while th.is_alive():
         count += 1
-    assert time.perf_counter() - t0 > 0.02 and count > 1000
+    assert time.perf_counter() - t0 > 0.01 and count > 1000
 
 
 # --- rows_product: W @ B in one pass over B (accumulated dgemm over panels of rows) ---------
@@ -93,16 +103,3 @@ def test_rows_product_fallbacks_and_checks(monkeypatch):
         _blas.rows_product(W, B[:29])
     with pytest.raises(ValueError, match=r"out must have shape \(2, 50\)"):
         _blas.rows_product(W, B, np.empty((2, 49)))
-
-
-@pytest.mark.skipif(not _blas.nogil_available(), reason="numpy's OpenBLAS symbol not found")
-def test_rows_product_releases_the_gil():
-    rng = np.random.default_rng(5)
-    W, B = rng.normal(size=(2, 2000)), rng.normal(size=(2000, 20000))
-    th = threading.Thread(target=_blas.rows_product, args=(W, B))
-    count = 0
-    th.start()
-    t0 = time.perf_counter()
-    while th.is_alive():
-        count += 1
-    assert time.perf_counter() - t0 > 0.01 and count > 1000

@@ -13,11 +13,11 @@ Two operations are offered:
   triangular F (n, n) stored in Fortran order, i.e. ``Z^T = F K^T``;
 - :func:`rows_product`: ``W @ B`` for a few coefficient rows W (k, n) and a tall-and-wide
   C-ordered block B (n, R), accumulated over panels of a few rows of B (``dgemm`` with
-  ``beta = 1``). Measured here (OpenBLAS 0.3.31, one thread, a 1000 x 50,000 block) this
-  streams B at the speed of a numpy sum for k = 1 and k = 2 alike (13-15 GB/s), where
-  numpy's ``W @ B`` (OpenBLAS's small-M dgemm, which packs B) reaches 7-10 GB/s for k = 2
-  and a gemv 12-14 GB/s for k = 1: the (k, R) output stays in L2 while each panel of B is
-  read once from memory.
+  ``beta = 1``). The (k, R) output stays in L2 while each panel of B is read once from
+  memory. Measured here (OpenBLAS 0.3.31, one thread, blocks of 150-1000 x 30,000-50,000,
+  inside the solver): 11.5-13 GB/s for k = 2 and 12.5-14.5 GB/s for k = 1, against 14-16.5
+  GB/s for a numpy sum of the same bytes. numpy's ``W @ B`` for k = 2 (OpenBLAS's small-M
+  dgemm, which packs B first) reaches 7-9 GB/s.
 """
 
 from __future__ import annotations

@@ -11,9 +11,9 @@ reads the block once, front to back::
 
 and both rows of the group that received a new center come from the same single pass
 (``dgemm`` accumulated over panels of eight block rows, :func:`riskrl.agents._blas.rows_product`).
-Measured here (OpenBLAS 0.3.31, one thread, 50,000 next states x 1000 centers) that streams
-the block at the speed of a plain numpy sum for one row and two alike (13-15 GB/s), where
-numpy's ``W @ block`` for two rows (a small-M dgemm that packs the block) reaches 7-10 GB/s,
+Measured here (OpenBLAS 0.3.31, one thread, inside the solver) that streams a block at
+11.5-13 GB/s for two rows and 12.5-14.5 GB/s for one, against 14-16.5 GB/s for a numpy sum.
+numpy's ``W @ block`` for two rows (a small-M dgemm that packs the block) reaches 7-9 GB/s,
 and a (next states x centers) layout with the coefficients as right-hand columns 8-10 GB/s.
 
 A new center appends one row (its kernel to the R kept next states), new next states append
