@@ -93,18 +93,12 @@ class KernelCache:
             new[: self.n[k], : self.R] = old[: self.n[k], : self.R]
             self.blocks[k] = new
 
-    def add_center(self, g: int, column: np.ndarray) -> None:
-        """Append the kernel between the ``R`` kept next states and a new center of group g
-        (``column`` may be the view :meth:`next_row` returned, already filled: no copy)."""
-        row = self.blocks[g][self.n[g], : self.R]
-        if not np.shares_memory(row, column):
-            row[:] = column.reshape(-1)
+    def add_center(self, g: int, kernel: Any, states: np.ndarray, center: np.ndarray) -> None:
+        """Append the row of a new center of group g: ``kernel(states, center[None], out=row)``
+        between the ``R`` kept (scaled) next states and the center, written straight into the
+        block (no temporary, no copy)."""
+        kernel(states, center[None], out=self.blocks[g][self.n[g], : self.R].reshape(self.R, 1))
         self.n[g] += 1
-
-    def next_row(self, g: int) -> np.ndarray:
-        """The (R, 1) view of the row the next center of group g will take (to be written in
-        place, then committed with :meth:`add_center`)."""
-        return self.blocks[g][self.n[g], : self.R].reshape(self.R, 1)
 
     def add_states(self, per_group: list[np.ndarray]) -> None:
         """Append next states: ``per_group[g]`` is their kernel to group g's centers,

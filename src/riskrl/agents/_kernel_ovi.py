@@ -72,6 +72,7 @@ from riskrl.agents._kernels import (
     action_kernel_matrix,
     blas_threads,
     stream_matmul,
+    work_array,
 )
 from riskrl.errors import InvalidParameterError
 
@@ -186,13 +187,19 @@ class KernelOVI(BaseAgent):
                 s2[a] = KA[a, a] - group.quad(Kc, overwrite=True)  # Kc is a fresh copy
         return s2
 
-    def _q_from(self, h: int, mu: np.ndarray, s2: np.ndarray) -> np.ndarray:
-        """Eq. (9): clip(mu + beta sqrt(s2 / lam), lo_h, hi_h), elementwise (A, N)."""
-        q = np.maximum(s2, 0.0)
+    def _optimistic(self, mu: np.ndarray, s2: np.ndarray, out: np.ndarray | None = None
+                    ) -> np.ndarray:
+        """mu + beta sqrt(s2 / lam), elementwise (into ``out`` if given), before clipping."""
+        q = np.maximum(s2, 0.0, out=out)
         q /= self.lam_
         np.sqrt(q, out=q)
         q *= self.beta
         q += mu
+        return q
+
+    def _q_from(self, h: int, mu: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        """Eq. (9): clip(mu + beta sqrt(s2 / lam), lo_h, hi_h), elementwise (A, N)."""
+        q = self._optimistic(mu, s2)
         return np.clip(q, self.clip_[0, h], self.clip_[1, h], out=q)
 
     def _set_W_mu(self, layer: _Layer) -> None:
@@ -217,8 +224,7 @@ class KernelOVI(BaseAgent):
                 layer.add_center(xs, raw, a, g)
                 prev = layers[h - 1] if h else None
                 if prev is not None and self._reserve(prev, g, prev.R):
-                    row = prev.cache.next_row(g)  # the kernel written straight into the cache
-                    prev.cache.add_center(g, self._kernel(prev.rows[: prev.R], xs[None], out=row))
+                    prev.cache.add_center(g, self._kernel, prev.rows[: prev.R], xs)
                 new.append(h)
         if self._resample() != "once":
             return  # every_episode: the backward pass draws the samples
@@ -351,22 +357,9 @@ class KernelOVI(BaseAgent):
                 Kx = self._kernel(layer.rows[s:e], Xn)
                 mu[:, s:e] = (Kx @ nxt.W_mu).T
                 s2[:, s:e] = self._fresh_s2(nxt, Kx)
-        q = np.maximum(s2, 0.0, out=self._scratch("q", s2.shape))
-        q /= self.lam_  # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
-        np.sqrt(q, out=q)
-        q *= self.beta
-        q += mu
+        q = self._optimistic(mu, s2, out=work_array(self, "_work_q", s2.shape))
+        # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
         return np.clip(q.max(axis=0), self.clip_[0, h + 1], self.clip_[1, h + 1])
-
-    def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """A work array of the backward pass, reused across steps and episodes (fresh large
-        arrays cost page faults at every call). Main thread only."""
-        size = int(np.prod(shape))
-        bufs = self.__dict__.setdefault("_bufs", {})
-        buf = bufs.get(name)
-        if buf is None or buf.size < size:
-            buf = bufs[name] = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
-        return buf[:size].reshape(shape)
 
     def _cached_mu_s2(self, layer: _Layer, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
         """mu (A, R) at the kept next states from the cache, one streamed pass per group, and
@@ -375,7 +368,7 @@ class KernelOVI(BaseAgent):
         updates: dict[int, list] = {}
         for g, v, coef in nxt.pending:
             updates.setdefault(g, []).append((v, coef))
-        mu = self._scratch("mu", (A, R))
+        mu = work_array(self, "_work_mu", (A, R))
         for g, acts in enumerate(self._group_actions):
             if layer.cache.n[g] == 0:
                 mu[acts] = 0.0
@@ -387,7 +380,8 @@ class KernelOVI(BaseAgent):
                     W.append((v if self._delta else v * KA[a, nxt.ac[idx]])[None])
                     targets.append((a, coef))
             W = np.vstack(W) if len(W) > 1 else W[0]
-            out = layer.cache.products(g, W, self._pool, self._scratch("products", (len(W), R)))
+            out = layer.cache.products(g, W, self._pool,
+                                       work_array(self, "_work_products", (len(W), R)))
             mu[acts] = out[: len(acts)]
             _apply_variance_updates(layer, out[len(acts):], targets)
         return mu, layer.s2[:, :R]
@@ -408,11 +402,7 @@ class KernelOVI(BaseAgent):
 
         def tile(task: tuple) -> None:
             (g, Xg, alpha_g, inv), s, e = task
-            size = (e - s) * len(Xg)
-            buf = getattr(self._tls, "buf", None)
-            if buf is None or buf.size < size:
-                buf = self._tls.buf = np.empty(max(size, step * len(Xg)))
-            Kg = self._kernel(rows[s:e], Xg, out=buf[:size].reshape(e - s, len(Xg)))
+            Kg = self._kernel(rows[s:e], Xg, out=work_array(self._tls, "tile", (e - s, len(Xg))))
             np.matmul(Kg, alpha_g, out=mu[g, s:e])
             s2[g, s:e] -= quad_terms(inv, Kg, overwrite=True)
 

@@ -47,6 +47,18 @@ _SQRT3 = np.sqrt(3.0)
 _SQRT5 = np.sqrt(5.0)
 
 
+def work_array(holder: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A float64 work array of ``shape`` kept as attribute ``name`` of ``holder`` (an object,
+    or a ``threading.local`` for per-thread arrays), grown by doubling and reused across calls:
+    fresh large arrays cost page faults at every call. Its contents are arbitrary."""
+    size = int(np.prod(shape))
+    buf = getattr(holder, name, None)
+    if buf is None or buf.size < size:
+        buf = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
+        setattr(holder, name, buf)
+    return buf[:size].reshape(shape)
+
+
 class StateKernel:
     """A stationary state kernel with unit diagonal, evaluated block-wise.
 
@@ -75,24 +87,14 @@ class StateKernel:
         self._local = threading.local()
 
     def _scratch(self, shape: tuple[int, int]) -> np.ndarray:
-        """A reused work array of the calling thread (fresh large allocations cost page faults
-        on every call)."""
-        buf = getattr(self._local, "buf", None)
-        size = shape[0] * shape[1]
-        if buf is None or buf.size < size:
-            buf = self._local.buf = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
-        return buf[:size].reshape(shape)
+        """A reused work array of the calling thread."""
+        return work_array(self._local, "buf", shape)
 
     def _augment(self, X: np.ndarray, c: np.ndarray, side: str) -> np.ndarray:
         """``[X - c; -|X - c|^2 / 2; 1]`` (side "a") or ``[X - c; 1; -|X - c|^2 / 2]`` (side
         "b"), feature-major (d + 2, n), in a reused work array of the calling thread."""
         n, d = X.shape
-        key = "aug_" + side
-        buf = getattr(self._local, key, None)
-        if buf is None or buf.size < (d + 2) * n:
-            buf = np.empty(max((d + 2) * n, 2 * (0 if buf is None else buf.size)))
-            setattr(self._local, key, buf)
-        T = buf[: (d + 2) * n].reshape(d + 2, n)
+        T = work_array(self._local, "aug_" + side, (d + 2, n))
         np.subtract(X.T, c[:, None], out=T[:d])
         sq, one = (T[d], T[d + 1]) if side == "a" else (T[d + 1], T[d])
         np.multiply(T[0], T[0], out=sq)
