@@ -30,6 +30,7 @@ __all__ = [
     "validate_params",
     "get_params",
     "check_random_state",
+    "check_observations",
 ]
 
 
@@ -196,3 +197,65 @@ def check_random_state(seed: int | np.random.Generator | np.random.SeedSequence 
 
 
 CallableT = Callable[..., Any]
+
+
+def check_observations(observations: Any, owner: str, *, shape: tuple[int, ...] | None = None,
+                       n_states: int | None = None) -> np.ndarray:
+    """A batch of observations checked against the env's observation space.
+
+    Parameters
+    ----------
+    observations : array-like
+        One observation or a batch: shape ``shape`` or ``(N, *shape)`` for a Box space; an
+        int or ints for a Discrete space.
+    owner : str
+        Who asks, for the message (e.g. ``"RAUCB.act"``).
+    shape : tuple of int, optional
+        The Box observation shape (then values must be finite numbers).
+    n_states : int, optional
+        The number of states of a Discrete space (then values must be integers in
+        ``[0, n_states)``).
+
+    Returns
+    -------
+    ndarray
+        float64 of shape (N, *shape) for a Box space, intp of shape (N,) for a Discrete one.
+
+    Raises
+    ------
+    InvalidParameterError
+        Naming the observation, the allowed shape or range and what was passed.
+    """
+    try:
+        arr = np.asarray(observations)
+    except Exception as exc:  # ragged lists and the like
+        raise InvalidParameterError(
+            f"The observation passed to {owner} must be array-like. Got {observations!r}.") from exc
+    if n_states is not None:
+        flat = arr.reshape(-1)
+        integral = (np.issubdtype(arr.dtype, np.integer) or (
+            np.issubdtype(arr.dtype, np.floating) and bool(np.all(np.isfinite(flat)))
+            and bool(np.all(flat == np.round(flat)))))
+        if arr.dtype == bool or arr.ndim > 1 or not integral or (
+                flat.size and (flat.min() < 0 or flat.max() >= n_states)):
+            raise InvalidParameterError(
+                f"The observation passed to {owner} must be a state (an int) in "
+                f"[0, {n_states - 1}], or a 1-d array of them. Got {observations!r}.")
+        return flat.astype(np.intp)
+    shape = tuple(shape or ())
+    if arr.shape == shape:
+        arr = arr[None]
+    if arr.shape[1:] != shape or arr.ndim != len(shape) + 1:
+        batch = "(" + ", ".join(["N", *map(str, shape)]) + ")"
+        raise InvalidParameterError(
+            f"The observation passed to {owner} must have shape {shape} (or {batch} for a "
+            f"batch). Got shape {arr.shape}.")
+    if not (np.issubdtype(arr.dtype, np.number) and arr.dtype != bool) or np.iscomplexobj(arr):
+        raise InvalidParameterTypeError(
+            f"The observation passed to {owner} must be real numbers. Got dtype {arr.dtype}.")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(arr)):
+        raise InvalidParameterError(
+            f"The observation passed to {owner} must be finite (no NaN or inf). Got "
+            f"{observations!r}.")
+    return arr

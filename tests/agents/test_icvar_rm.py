@@ -101,3 +101,7 @@ def test_bad_model_and_act():
         agent.act(0, 3)
     with pytest.raises(InvalidParameterError, match="state"):
         agent.act(5, 0)
+    for bad in (-1, 1.5, np.nan, [0, 1]):
+        with pytest.raises(InvalidParameterError, match="state"):
+            agent.act(bad, 0)
+    assert agent.act(np.int64(2), 0) == agent.act(2.0, 0)

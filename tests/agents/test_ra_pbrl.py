@@ -153,6 +153,9 @@ def test_policy_act_and_planning_interop():
             assert a == pi(h, s, history)
             history.append((s, a))
             s = int(TINY.sample_next(h, s, a, rng))
+    for bad_state, bad_step in [(TINY.n_states, 0), (-1, 0), (0.5, 0), (0, 3), (0, -1)]:
+        with pytest.raises(InvalidParameterError, match="state|'step'"):
+            agent.act(bad_state, bad_step)
 
 
 def test_bad_inputs():

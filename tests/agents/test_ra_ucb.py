@@ -329,3 +329,21 @@ def test_bad_learn_and_act_arguments():
     agent.learn(1)
     with pytest.raises(InvalidParameterError, match="'step'.*\\[0, 2\\]"):
         agent.act(np.zeros(2), 3)
+    with pytest.raises(InvalidParameterError, match="shape \\(2,\\).*Got shape \\(7,\\)"):
+        agent.act(np.zeros(7), 0)
+    with pytest.raises(InvalidParameterError, match="finite"):
+        agent.act(np.array([0.5, np.nan]), 0)
+    with pytest.raises(InvalidParameterError, match="finite"):
+        agent.q_values(np.array([[0.5, 0.5], [np.inf, 0.0]]), 0)
+    assert agent.q_values([0.5, 0.5], 0).shape == (1, 4)  # one observation, as a list
+    assert agent.q_values(np.full((3, 2), 0.5), 0).shape == (3, 4)
+
+
+def test_tabular_act_refuses_states_outside_the_model():
+    agent = RAUCB(gymnasium.make("riskrl/TabularMDP-v0", model=random_mdp(3, 2, 3, 0)),
+                  kernel="onehot", n_samples=2)
+    agent.learn(2)
+    assert agent.act(2, 0) in (0, 1)
+    for bad in (3, -1, 1.5, True):
+        with pytest.raises(InvalidParameterError, match="state .*\\[0, 2\\]"):
+            agent.act(bad, 0)

@@ -10,6 +10,7 @@ import pytest
 from riskrl._validation import (
     Interval,
     StrOptions,
+    check_observations,
     check_random_state,
     get_params,
     validate_parameter,
@@ -113,3 +114,21 @@ def test_check_random_state_reproducible_and_no_global_state():
     for bad in (-1, 1.5, "x", True):
         with pytest.raises(InvalidParameterError, match="'seed' parameter"):
             check_random_state(bad)
+
+
+def test_check_observations_box_and_discrete():
+    one = check_observations([0.5, 1.0], "A.act", shape=(2,))
+    assert one.shape == (1, 2) and one.dtype == np.float64
+    assert check_observations(np.ones((3, 2), dtype=np.float32), "A.act", shape=(2,)).shape == (3, 2)
+    for bad, match in [(np.ones(3), r"shape \(2,\) \(or \(N, 2\) for a batch\). Got shape \(3,\)"),
+                       (np.ones((2, 2, 2)), "Got shape"), ([0.0, np.nan], "finite"),
+                       ([np.inf, 0.0], "finite")]:
+        with pytest.raises(InvalidParameterError, match=match):
+            check_observations(bad, "A.act", shape=(2,))
+    with pytest.raises(InvalidParameterTypeError, match="real numbers"):
+        check_observations(np.array(["a", "b"]), "A.act", shape=(2,))
+    np.testing.assert_array_equal(check_observations(2, "A.act", n_states=3), [2])
+    np.testing.assert_array_equal(check_observations([0, 2.0], "A.act", n_states=3), [0, 2])
+    for bad in (3, -1, 1.5, np.nan, True, [[0]]):
+        with pytest.raises(InvalidParameterError, match=r"A.act must be a state .*\[0, 2\]"):
+            check_observations(bad, "A.act", n_states=3)

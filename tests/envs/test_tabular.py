@@ -11,6 +11,7 @@ from scipy import stats
 import riskrl  # noqa: F401  (registers the environments)
 from riskrl.envs.tabular import (
     TabularMDPEnv,
+    _sample_rows,
     TabularModel,
     as_tabular_model,
     du_lower_bound_chain,
@@ -84,6 +85,20 @@ def test_sample_next_matches_kernel_and_never_draws_zero_probability_states():
     assert res.pvalue > 1e-3
     assert model.sample_next(0, np.array([0, 1]), np.array([1, 0]),
                              np.random.default_rng(0)).shape == (2,)
+
+
+def test_batched_draws_never_run_into_the_next_row():
+    """The largest uniform numpy can draw, 1 - 2^-53, rounds up to i + 1 once offset by a
+    row index i >= 1 of the batched search: the draw must still be its row's last state of
+    positive probability, never a state of probability zero."""
+
+    class LargestUniform:
+        def random(self, shape):
+            return np.full(shape, np.nextafter(1.0, 0.0))
+
+    probs = np.array([[1.0, 0.0], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0], [0.2, 0.0]])
+    np.testing.assert_array_equal(_sample_rows(probs, 2, LargestUniform()),
+                                  [[0, 0], [0, 0], [1, 1], [1, 1], [0, 0]])
 
 
 def test_as_tabular_model_hints_at_env():

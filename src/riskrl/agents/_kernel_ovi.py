@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from riskrl._validation import check_observations
 from riskrl.agents._base import BaseAgent, History
 from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
@@ -428,8 +429,13 @@ class KernelOVI(BaseAgent):
         """
         self._check_fitted()
         h = self._check_step(step)
-        X = self._scale(np.asarray(observations).reshape((-1,) + self._raw[0]))
-        return self._q_matrix(h, X).T
+        return self._q_matrix(h, self._scale(self._check_observations(observations))).T
+
+    def _check_observations(self, observations: Any) -> np.ndarray:
+        space, owner = self.env.observation_space, f"{type(self).__name__}.act"
+        if isinstance(space, spaces.Discrete):
+            return check_observations(observations, owner, n_states=int(space.n))
+        return check_observations(observations, owner, shape=self._raw[0])
 
     def _q_matrix(self, h: int, X: np.ndarray) -> np.ndarray:
         """Q_h at scaled states X (N, d), as an (A, N) array."""
@@ -440,7 +446,7 @@ class KernelOVI(BaseAgent):
 
     def act(self, observation: Any, step: int) -> int:
         """Greedy action of the current Q at ``step`` (0-based); ties to the lowest index."""
-        return int(np.argmax(self.q_values(np.asarray(observation)[None], step)[0]))
+        return int(np.argmax(self.q_values(observation, step)[0]))
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "_layers"):

@@ -34,6 +34,7 @@ from riskrl._validation import (
     Interval,
     NoneOk,
     StrOptions,
+    check_observations,
     check_random_state,
     validate_parameter,
 )
@@ -371,7 +372,15 @@ class PbRLBase(BaseAgent):
     def act(self, observation: Any, step: int) -> int:
         """Action of :meth:`policy` (tracks the episode's history; resets at step 0)."""
         tree = self.policy().tree
-        s = int(observation)
+        S, H, owner = self.trans_.S, self.trans_.H, f"{type(self).__name__}.act"
+        if isinstance(step, bool) or not isinstance(step, int | np.integer) or not 0 <= step < H:
+            raise InvalidParameterError(
+                f"The 'step' passed to {owner} must be an int in [0, {H - 1}]. Got {step!r}.")
+        if np.ndim(observation) != 0:
+            raise InvalidParameterError(
+                f"The observation passed to {owner} must be one state (an int) in [0, {S - 1}]. "
+                f"Got {observation!r}.")
+        s = int(check_observations(observation, owner, n_states=S)[0])
         if step == 0 or getattr(self, "_act_step", None) != step - 1:
             self._act_node = 0
         else:

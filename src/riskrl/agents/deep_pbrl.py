@@ -70,7 +70,7 @@ import gymnasium
 import numpy as np
 
 from riskrl._io import read_npz, write_npz
-from riskrl._validation import InstanceOf, Interval, NoneOk, StrOptions
+from riskrl._validation import InstanceOf, Interval, NoneOk, StrOptions, check_observations
 from riskrl.agents._base import BaseAgent, History
 from riskrl.agents._deep_policy import (
     ObsNormalizer,
@@ -516,7 +516,11 @@ class DeepPbRL(BaseAgent):
     def act(self, observation: Any, step: int = 0) -> np.ndarray:
         """The deterministic mean policy ``clip(f_mu(normalise(observation)), -1, 1)``."""
         self._check_learned()
-        obs = np.asarray(observation, dtype=np.float64).reshape(1, -1)
+        obs = check_observations(observation, "DeepPbRL.act", shape=(len(self.obs_mean_),))
+        if len(obs) != 1:
+            raise InvalidParameterError(
+                f"DeepPbRL.act takes one observation of shape ({len(self.obs_mean_)},). Got a "
+                f"batch of {len(obs)}.")
         z = self._normalizer().normalize(obs)
         a = policy_forward(self.policy_mean_, z, z.shape[1], self._act_dim(),
                            self.policy_hidden)[0]

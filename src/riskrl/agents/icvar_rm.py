@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from riskrl._validation import InstanceOf, Interval, NoneOk, validate_parameter
+from riskrl._validation import InstanceOf, Interval, NoneOk, check_observations, validate_parameter
 from riskrl.agents._base import BaseAgent, History
 from riskrl.errors import InvalidParameterError, RiskrlError
 
@@ -215,9 +215,9 @@ class ICVaRRM(BaseAgent):
         if isinstance(step, bool) or not isinstance(step, int | np.integer) or not 0 <= step < H:
             raise InvalidParameterError(
                 f"The 'step' passed to ICVaRRM.act must be an int in [0, {H - 1}]. Got {step!r}.")
-        s = int(np.asarray(observation).reshape(()))
-        if not 0 <= s < S:
+        if np.ndim(observation) != 0:
             raise InvalidParameterError(
-                f"The observation passed to ICVaRRM.act must be a state in [0, {S - 1}]. "
-                f"Got {observation!r}.")
+                f"The observation passed to ICVaRRM.act must be one state (an int) in "
+                f"[0, {S - 1}]. Got {observation!r}.")
+        s = int(check_observations(observation, "ICVaRRM.act", n_states=S)[0])
         return int(np.argmax(self.q_[int(step), s]))

@@ -234,7 +234,10 @@ def _sample_rows(probs: np.ndarray, m: int, rng: np.random.Generator) -> np.ndar
     """``m`` inverse-CDF draws from each row of ``probs`` (N, S), vectorised over N and m.
 
     The CDF of each row is divided by its last entry, so the last state of positive
-    probability has CDF exactly 1 and states of zero probability are never drawn.
+    probability has CDF exactly 1 and states of zero probability are never drawn. All rows
+    are searched at once in one sorted array (row i offset by i); ``u + i`` can round up to
+    ``i + 1`` for large i, so each draw is clamped to its row's last state of positive
+    probability.
     """
     n, S = probs.shape
     cdf = np.cumsum(probs, axis=1)
@@ -243,7 +246,8 @@ def _sample_rows(probs: np.ndarray, m: int, rng: np.random.Generator) -> np.ndar
     u = rng.random((n, m))
     flat = (cdf + offsets).ravel()
     idx = np.searchsorted(flat, (u + offsets).ravel(), side="right").reshape(n, m)
-    return np.minimum(idx - S * np.arange(n)[:, None], S - 1)
+    last = S - 1 - np.argmax(probs[:, ::-1] > 0, axis=1)
+    return np.minimum(idx - S * np.arange(n)[:, None], last[:, None])
 
 
 def as_tabular_model(model: Any, owner: str) -> TabularModel:
