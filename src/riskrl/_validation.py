@@ -36,7 +36,12 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Interval:
-    """A real or integer interval; ``closed`` in {"left", "right", "both", "neither"}."""
+    """A real or integer interval; ``closed`` in {"left", "right", "both", "neither"}.
+
+    NaN never satisfies it, and neither do -inf and inf (an open end is unbounded, not a
+    place for an infinite value: an infinite reward, bound or width only turns into an
+    overflow or a NaN later).
+    """
 
     type: type
     left: float | None
@@ -49,7 +54,7 @@ class Interval:
                 if not (self.type is Integral and isinstance(value, np.integer)):
                     return False
         v = float(value)
-        if math.isnan(v):
+        if not math.isfinite(v):
             return False
         lo_ok = self.left is None or (
             v >= self.left if self.closed in ("left", "both") else v > self.left
@@ -61,8 +66,8 @@ class Interval:
 
     def __str__(self) -> str:
         kind = "an int" if self.type is Integral else "a float"
-        lb = "[" if self.closed in ("left", "both") else "("
-        rb = "]" if self.closed in ("right", "both") else ")"
+        lb = "[" if self.closed in ("left", "both") and self.left is not None else "("
+        rb = "]" if self.closed in ("right", "both") and self.right is not None else ")"
         lo = "-inf" if self.left is None else f"{self.left:g}"
         hi = "inf" if self.right is None else f"{self.right:g}"
         return f"{kind} in {lb}{lo}, {hi}{rb}"

@@ -52,6 +52,9 @@ class _Toy:
         (Interval(Integral, 1, None, closed="left"), 1.0, False),
         (Interval(Integral, 1, None, closed="left"), np.int64(5), True),
         (Interval(Integral, 1, None, closed="left"), True, False),
+        (Interval(Real, 0, None, closed="left"), float("inf"), False),
+        (Interval(Real, None, None), -np.inf, False),
+        (Interval(Real, None, None), np.float64(-1e308), True),
     ],
 )
 def test_interval(interval, value, ok):
@@ -61,6 +64,8 @@ def test_interval(interval, value, ok):
 def test_interval_str():
     assert str(Interval(Real, 0, 1, closed="right")) == "a float in (0, 1]"
     assert str(Interval(Integral, 1, None, closed="left")) == "an int in [1, inf)"
+    assert str(Interval(Integral, 1, None, closed="both")) == "an int in [1, inf)"
+    assert str(Interval(Real, None, None)) == "a float in (-inf, inf)"
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,24 @@ def test_check_env_and_declared_attributes():
     env.close()
 
 
+
+@pytest.mark.parametrize("kwargs, bounds", [
+    ({"forward_reward_weight": 3.0}, (-70.6, 60.0)),     # 3 * 20 m/s above, the penalty below
+    ({"forward_reward_weight": 5.0}, (-100.6, 100.0)),   # -5 * 20 below the penalty
+    ({"risk_penalty": 50.0}, (-20.6, 50.0)),             # a "penalty" that pays more than speed
+    ({"ctrl_cost_weight": 1.0}, (-76.0, 20.0)),          # six torques at most 1 each
+])
+def test_reward_bounds_follow_the_reward_weights(kwargs, bounds):
+    env = gymnasium.make(ENV_ID, horizon=2, **kwargs)
+    assert env.unwrapped.reward_bounds == pytest.approx(bounds)
+    env.close()
+
+
+def test_infinite_parameters_are_refused():
+    with pytest.raises(InvalidParameterError, match="'risk_penalty'.*Got -inf"):
+        gymnasium.make(ENV_ID, risk_penalty=-np.inf)
+
+
 def test_risk_mechanism_with_stubbed_velocity():
     rng = np.random.default_rng(0)
     n = 200_000
@@ -116,7 +134,7 @@ def test_gymnasium_make_truncates_at_horizon():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"horizon": 0}, r"'horizon' parameter of RiskyHalfCheetahEnv must be an int in \[1, inf\]"),
+        ({"horizon": 0}, r"'horizon' parameter of RiskyHalfCheetahEnv must be an int in \[1, inf\)"),
         ({"risk_prob": 1.5}, r"'risk_prob' .* a float in \[0, 1\]. Got 1.5"),
         ({"horizon": 2.5}, r"'horizon'"),
     ],

@@ -11,8 +11,8 @@ from scipy import stats
 import riskrl  # noqa: F401  (registers the environments)
 from riskrl.envs.tabular import (
     TabularMDPEnv,
-    _sample_rows,
     TabularModel,
+    _sample_rows,
     as_tabular_model,
     du_lower_bound_chain,
     random_mdp,

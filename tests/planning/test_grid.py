@@ -207,3 +207,20 @@ def test_two_resolutions_agree(risk, tol, tol_max):
     far = env.distance_to_cliff(np.stack([xs, ys], -1)) > 0.5
     gap = np.abs(coarse.V_[0] - fine.V_[0][::2, ::2])[far]
     assert gap.max() < tol_max and np.median(gap) < tol
+
+
+def test_changed_parameters_are_used_by_the_next_plan():
+    """Editing risk or resolution between two plan() calls plans the new problem (the same
+    numbers as a fresh planner), not the cached one."""
+    env = RobotNavigationEnv()
+    planner = GridPlanner(env, "mean", resolution=0.5, n_angles=8).plan()
+    mean_value = planner.start_value_
+    planner.risk = "cvar:0.1"
+    planner.plan()
+    fresh = GridPlanner(env, "cvar:0.1", resolution=0.5, n_angles=8).plan()
+    assert planner.start_value_ == fresh.start_value_ < mean_value - 1.0
+    planner.resolution = 0.25
+    planner.plan()
+    finer = GridPlanner(env, "cvar:0.1", resolution=0.25, n_angles=8).plan()
+    assert planner.V_.shape == finer.V_.shape != fresh.V_.shape
+    np.testing.assert_array_equal(planner.V_, finer.V_)

@@ -159,13 +159,14 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
 
     Rewards
     -------
-    ``r = f - ctrl_cost_weight * ||a||^2`` where ``f = v`` (``v = dx/dt`` over the step) unless
-    ``v > risk_velocity`` and ``U < risk_prob`` (``U ~ U(0, 1)`` drawn on every step), in which
-    case ``f = risk_penalty``. ``info`` holds ``x_velocity``, ``reward_forward`` (the ``f``
+    ``r = f - ctrl_cost_weight * ||a||^2`` where ``f = forward_reward_weight * v`` (``v = dx/dt``
+    over the step; the weight is 1 by default) unless ``v > risk_velocity`` and ``U < risk_prob``
+    (``U ~ U(0, 1)`` drawn on every step), in which case ``f = risk_penalty``. ``info`` holds ``x_velocity``, ``reward_forward`` (the ``f``
     paid), ``reward_forward_nominal`` (``v``), ``reward_ctrl``, ``risk_event`` (bool) and
     ``risky`` (``v > risk_velocity``). ``reward_bounds`` are approximate (HalfCheetah's
-    velocity is unbounded in principle): ``(min(risk_penalty, -20) - 6 * ctrl_cost_weight,
-    20)``, i.e. ``(-70.6, 20.0)`` by default, for speeds within +-20 m/s.
+    velocity is unbounded in principle): with ``w = |forward_reward_weight|``,
+    ``(min(risk_penalty, -20 w) - 6 * ctrl_cost_weight, max(risk_penalty, 20 w))``, i.e.
+    ``(-70.6, 20.0)`` by default, for speeds within +-20 m/s.
 
     Starting State
     --------------
@@ -226,7 +227,9 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
         self.action_space = self.mujoco_env.action_space
         self.observation_space = self.mujoco_env.observation_space
         ctrl_max = float(self.mujoco_env._ctrl_cost_weight) * self.action_space.shape[0]
-        self.reward_bounds = (min(self.risk_penalty, -_MAX_SPEED) - ctrl_max, _MAX_SPEED)
+        forward_max = abs(float(self.mujoco_env._forward_reward_weight)) * _MAX_SPEED
+        self.reward_bounds = (min(self.risk_penalty, -forward_max) - ctrl_max,
+                              max(self.risk_penalty, forward_max))
         self._t = 0
 
     # --- Gymnasium API -----------------------------------------------------------------------

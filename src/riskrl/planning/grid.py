@@ -121,7 +121,10 @@ class GridPlanner:
 
     # ------------------------------------------------------------------ setup
     def _setup(self) -> None:
-        if hasattr(self, "_rho"):
+        # Set up again whenever a parameter changed since the last setup (set_params-style
+        # edits of risk, resolution, n_angles or env between two plan() calls).
+        key = (id(self.env), repr(self.risk), repr(self.resolution), repr(self.n_angles))
+        if getattr(self, "_setup_key", None) == key:
             return
         owner = type(self).__name__
         validate_params(self)
@@ -153,6 +156,7 @@ class GridPlanner:
             self._cont[:, a] = ~term
             idx[:, a], fx[:, a], fy[:, a] = self._weights(nxt)
         self._interp = (idx, fx, fy)
+        self._setup_key = key
 
     def _weights(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bilinear interpolation data: flat lower-left node index and the two fractions."""
