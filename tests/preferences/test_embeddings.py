@@ -91,6 +91,10 @@ def test_trajectory_formats_and_errors():
         emb({"s": STATES})
     with pytest.raises(InvalidParameterTypeError, match="Trajectory"):
         emb(42)
+    # the dataclass itself is checked too (it stores whatever it is given)
+    assert np.array_equal(emb(Trajectory(list(STATES), list(ACTIONS))), emb((STATES, ACTIONS)))
+    with pytest.raises(InvalidParameterError, match="states of shape"):
+        emb(Trajectory(list(STATES[:-1]), list(ACTIONS)))
 
 
 @pytest.mark.parametrize("call, match", [

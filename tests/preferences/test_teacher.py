@@ -83,3 +83,6 @@ def test_bad_feature_shapes():
     teacher = BradleyTerryTeacher(np.ones(4), EMB, rng=0)
     with pytest.raises(InvalidParameterError, match="phi1"):
         teacher.prefer_features(np.ones((3, 5)), np.ones((3, 4)))
+    with pytest.raises(InvalidParameterError, match="'phi2'.*finite"):
+        teacher.prefer_features(np.ones((3, 4)), np.array([[0.0, 1.0, np.nan, 0.0]] * 3))
+    assert teacher.n_queries_ == 0  # nothing was answered

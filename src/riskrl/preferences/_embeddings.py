@@ -70,9 +70,9 @@ class Trajectory:
 
 def as_trajectory(trajectory: Any, owner: str = "embedding") -> Trajectory:
     """Coerce a :class:`Trajectory`, a ``(states, actions)`` pair or a mapping to a Trajectory."""
-    if isinstance(trajectory, Trajectory):
-        return trajectory
-    if isinstance(trajectory, Mapping):
+    if isinstance(trajectory, Trajectory):  # checked too: the dataclass takes anything
+        states, actions = trajectory.states, trajectory.actions
+    elif isinstance(trajectory, Mapping):
         try:
             states, actions = trajectory["states"], trajectory["actions"]
         except KeyError:

@@ -136,6 +136,10 @@ class BradleyTerryTeacher:
             raise InvalidParameterError(
                 f"The {name!r} argument of {type(self).__name__} must have a last axis of the "
                 f"embedding's dimension {self.w_star.shape[0]}. Got shape {arr.shape!r}.")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidParameterError(
+                f"The {name!r} argument of {type(self).__name__} must be finite (no NaN or "
+                "inf): a NaN reward difference would be answered 0 silently.")
         return arr
 
     def probability_features(self, phi1: Any, phi2: Any) -> np.ndarray:
