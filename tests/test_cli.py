@@ -14,6 +14,7 @@ import riskrl
 from riskrl.cli import app
 
 STANDIN_DIR = Path(__file__).resolve().parent / "experiments"
+STANDIN = "standin_agent:TabularStandIn"
 runner = CliRunner()
 
 
@@ -67,10 +68,29 @@ RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
     (["evaluate", "{tmp}/nowhere"], "does not exist"),
     (["reproduce", "ra-pbrl-statc"], "Did you mean 'ra-pbrl-static'?"),
     (["list", "algo"], "Did you mean 'algos'?"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--algo-kwargs",
+      '{"delta": null}', "--out", "{tmp}/r"], "key 'algo_kwargs.delta' is null"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--root-seed", "3",
+      "--out", "{tmp}/r"], "--root-seed is the root of --n-seeds"),
+    (["evaluate", "{tmp}/nowhere", "--seed", "-1"],
+     "'seed' parameter of evaluate_run must be an int in [0, inf). Got -1"),
+    (["reproduce", "ra-pbrl-static", "--quick", "--seeds", "-1", "--out", "{tmp}/rp"],
+     "'seeds' parameter of reproduce('ra-pbrl-static') must be a non-empty list"),
+    (["reproduce", "ra-pbrl-static", "--quick", "--seeds", ",", "--out", "{tmp}/rp"],
+     "'seeds' parameter of reproduce('ra-pbrl-static') must be a non-empty list"),
+    (["reproduce", "ra-pbrl-nested", "--quick", "--seeds", "0,0", "--out", "{tmp}/rp"],
+     "must not repeat a seed"),
+    (["plot", "{tmp}/nowhere", "--out", "{tmp}/afile"],
+     "--out '{tmp}/afile' exists and is not a directory."),
+    (["reproduce", "ra-pbrl-static", "--quick", "--out", "{tmp}/afile"],
+     "--out '{tmp}/afile' exists and is not a directory."),
+    (["demo", "--out", "{tmp}/afile"], "--out '{tmp}/afile' exists and is not a directory."),
 ])
 def test_user_errors_exit_2_one_line_no_traceback(tmp_path, args, match):
     (tmp_path / "typo.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n'
                                         'episode = 3\n')
+    (tmp_path / "afile").write_text("not a folder")
+    match = match.replace("{tmp}", str(tmp_path))
     result = invoke(*[a.replace("{tmp}", str(tmp_path)) for a in args])
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output
@@ -78,6 +98,7 @@ def test_user_errors_exit_2_one_line_no_traceback(tmp_path, args, match):
     assert match in result.output
     assert len(result.output.strip().splitlines()) == 1
     assert len(result.output) < 600
+    assert not (tmp_path / "r").exists() and not (tmp_path / "rp").exists()
 
 
 def test_real_process_exit_code_and_stderr(tmp_path):
@@ -103,6 +124,10 @@ def test_run_plot_evaluate(tmp_path):
     assert (out / "config.toml").read_text().count("epsilon = 0.5") == 1
     result = invoke("plot", str(out))
     assert result.exit_code == 0 and "regret_curves.png" in result.output
+    (tmp_path / "afile").write_text("x")  # a folder inside a file: one line, no traceback
+    result = invoke("plot", str(out), "--out", str(tmp_path / "afile" / "figs"))
+    assert result.exit_code == 2 and result.output.startswith("Error: ")
+    assert len(result.output.strip().splitlines()) == 1
     assert (out / "return_histograms.png").is_file()
     result = invoke("evaluate", str(out), "--episodes", "20")
     assert result.exit_code == 0, result.output
@@ -115,3 +140,54 @@ def test_run_plot_evaluate(tmp_path):
     assert invoke(*args).exit_code == 0
     changed = invoke(*[a if a != "12" else "13" for a in args])
     assert changed.exit_code == 2 and "--force" in changed.output
+
+
+def test_null_kwarg_then_corrected_command(tmp_path):
+    out = str(tmp_path / "r")
+    args = ["run", "--algo", STANDIN, "--env", "riskrl/TabularMDP-v0", "--episodes", "2",
+            "--env-kwargs", "model=random,S=3,A=2,H=3", "--out", out, "--quiet"]
+    bad = invoke(*args, "--algo-kwargs", '{"epsilon": null}')
+    assert bad.exit_code == 2 and "key 'algo_kwargs.epsilon' is null" in bad.output
+    assert not Path(out).exists()
+    good = invoke(*args, "--algo-kwargs", '{"epsilon": 0.5}')
+    assert good.exit_code == 0, good.output
+    assert len(pd.read_parquet(Path(out) / "results.parquet")) == 2
+
+
+def test_sweep_ray_address_unreachable(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (optional extra riskrl[ray])")
+
+    def no_cluster(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    toml = tmp_path / "small.toml"
+    toml.write_text(f'algo = "{STANDIN}"\nenv = "riskrl/TabularMDP-v0"\nepisodes = 2\n')
+    result = invoke("sweep", str(toml), "--backend", "ray", "--address", "auto", "--out",
+                    str(tmp_path / "r"))
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith("Error: --backend ray could not join the Ray cluster at "
+                                    "--address 'auto': Could not find any running Ray")
+    assert len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
+def test_sweep_summary_one_row_per_episodes_value(tmp_path):
+    toml = tmp_path / "ep.toml"
+    toml.write_text(f'algo = "{STANDIN}"\nenv = "riskrl/TabularMDP-v0"\nseed = [0, 1]\n'
+                    'episodes = [2, 10]\n[env_kwargs]\nmodel = "random"\nS = 3\nA = 2\n'
+                    'H = 3\n')
+    out = tmp_path / "r"
+    result = invoke("sweep", str(toml), "--out", str(out), "--workers", "1")
+    assert result.exit_code == 0, result.output
+    frame = pd.read_parquet(out / "results.parquet")
+    rows = [line.split() for line in result.output.splitlines() if line.startswith(STANDIN)]
+    assert [r[3] for r in rows] == ["2", "10"]  # the episodes column, one row each
+    for r in rows:
+        cell = frame[frame.episodes == int(r[3])]
+        last = cell[cell.episode >= cell.episode.max() * 0.9]
+        assert r[4] == "2"  # seeds
+        assert float(r[5]) == pytest.approx(last["return"].mean(), abs=6e-4)
+        regret = cell.groupby("seed")["regret"].sum().mean()
+        assert float(r[6]) == pytest.approx(regret, abs=6e-4)

@@ -54,3 +54,13 @@ def test_demo_deterministic(tmp_path):
 def test_demo_bad_parameters(tmp_path, kwargs, match):
     with pytest.raises(InvalidParameterError, match=match):
         run_demo(echo=lambda s: None, out_dir=tmp_path, **kwargs)
+
+
+def test_demo_out_dir_that_is_a_file_refused_before_training(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    lines: list[str] = []
+    with pytest.raises(InvalidParameterError, match=r"'out_dir' parameter of run_demo must be "
+                                                    r"a folder.*existing file"):
+        run_demo(echo=lines.append, out_dir=afile, n_episodes=12, n_eval=60)
+    assert lines == []  # nothing trained or printed

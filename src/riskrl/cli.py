@@ -64,7 +64,8 @@ def _user_errors() -> Iterator[None]:
     except SweepError as exc:
         typer.echo(f"Error: {exc}", err=True)
         raise typer.Exit(1) from None
-    except (RiskrlError, ValueError, FileNotFoundError) as exc:
+    except (RiskrlError, ValueError, FileNotFoundError, FileExistsError,
+            NotADirectoryError) as exc:
         typer.echo(f"Error: {exc}", err=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
@@ -105,6 +106,12 @@ def _parse_kwargs(text: str | None, flag: str) -> dict[str, Any]:
     return out
 
 
+def _check_out(out: Path | None) -> None:
+    """Refuse an ``--out`` that is a file before any work is done."""
+    if out is not None and out.exists() and not out.is_dir():
+        raise RiskrlValueError(f"--out {str(out)!r} exists and is not a directory.")
+
+
 def _one_or_list(values: list | None) -> Any:
     if not values:
         return None
@@ -113,12 +120,13 @@ def _one_or_list(values: list | None) -> Any:
 
 def _print_results(frame: Any, out: Path) -> None:
     from riskrl.experiments.evaluation import format_table
+    from riskrl.experiments.report import cell_columns
 
     if frame.empty:
         return
-    last = frame[frame["episode"] >= frame.groupby(["algo", "env", "risk", "seed"])["episode"]
-                 .transform("max") * 0.9]
-    keys = ["algo", "env", "risk"]
+    cell = cell_columns(frame)  # algo, env, risk, seed and other grid axes (episodes)
+    last = frame[frame["episode"] >= frame.groupby(cell)["episode"].transform("max") * 0.9]
+    keys = [c for c in cell if c != "seed"]
     table = last.groupby(keys, sort=False).agg(seeds=("seed", "nunique"),
                                                final_return=("return", "mean")).reset_index()
     regret = frame.groupby([*keys, "seed"], sort=False)["regret"].sum(min_count=1)
@@ -167,6 +175,9 @@ def run(
     with _user_errors():
         from riskrl.experiments.sweep import run_sweep
 
+        if root_seed is not None and n_seeds is None:
+            raise RiskrlValueError("--root-seed is the root of --n-seeds: give --n-seeds too, "
+                                   "or use --seed.")
         raw = {"algo": _one_or_list(algo), "env": _one_or_list(env),
                "risk": _one_or_list(risk), "episodes": episodes, "seed": _one_or_list(seed),
                "n_seeds": n_seeds, "root_seed": root_seed, "eval_episodes": eval_episodes,
@@ -215,6 +226,7 @@ def plot(
     with _user_errors():
         from riskrl.experiments.report import plot_run
 
+        _check_out(out)
         for path in plot_run(run_dir, out):
             typer.echo(str(path))
 
@@ -257,7 +269,7 @@ def reproduce(
                 raise RiskrlValueError(
                     f"--seeds must be comma-separated ints. Got {seeds!r}.") from None
         out = out if out is not None else Path("runs") / name
-        out.mkdir(parents=True, exist_ok=True)
+        _check_out(out)  # the reproduction creates it once its arguments are checked
         fn(out, quick=quick, seeds=seed_list, progress=not quiet)
 
 
@@ -306,9 +318,11 @@ def demo(
                                     "(default: the current folder).")] = None,
 ) -> None:
     """Run a quick demo on an embedded default and print a readable result."""
-    from riskrl.experiments.demo import run_demo
+    with _user_errors():
+        from riskrl.experiments.demo import run_demo
 
-    run_demo(echo=typer.echo, out_dir=out)
+        _check_out(out)
+        run_demo(echo=typer.echo, out_dir=out)
 
 
 def main() -> None:

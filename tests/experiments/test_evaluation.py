@@ -99,6 +99,9 @@ def test_evaluate_policy_max_steps_and_validation():
         evaluate_policy(env, lambda o, s: 0, 0)
     with pytest.raises(InvalidParameterError, match="'act'"):
         evaluate_policy(env, "not callable", 2)
+    with pytest.raises(InvalidParameterError, match=r"'seed' parameter of evaluate_policy must "
+                                                    r"be an int in \[0, inf\).*Got -1"):
+        evaluate_policy(env, lambda o, s: 0, 2, seed=-1)
 
 
 def _frame() -> pd.DataFrame:

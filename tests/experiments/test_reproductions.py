@@ -81,3 +81,45 @@ def test_save_outputs(tmp_path):
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "results.parquet"), results)
     assert pd.read_csv(tmp_path / "table.csv")["mean"].tolist() == [2.75]
     assert "2.750 [" in (tmp_path / "table.md").read_text() and printed[0].startswith("T\n")
+
+
+@pytest.mark.parametrize("seeds, match", [
+    ([-1], "be a non-empty list of ints >= 0"),
+    ([], "be a non-empty list of ints >= 0"),
+    ([0, 0], "not repeat a seed"),
+])
+def test_ra_pbrl_bad_seeds(tmp_path, seeds, match):
+    from riskrl.errors import InvalidParameterError
+    from riskrl.experiments.reproductions import ra_pbrl
+
+    for fn, objective in ((ra_pbrl.reproduce_static, "static"),
+                          (ra_pbrl.reproduce_nested, "nested")):
+        with pytest.raises(InvalidParameterError,
+                           match=rf"'seeds' parameter of reproduce\('ra-pbrl-{objective}'\) "
+                                 f"must {match}"):
+            fn(tmp_path / "out", quick=True, seeds=seeds, progress=False)
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_ra_pbrl_embedding_typo(tmp_path):
+    from riskrl.errors import InvalidParameterError
+    from riskrl.experiments.reproductions import ra_pbrl
+
+    with pytest.raises(InvalidParameterError, match=r"'embedding'.*Did you mean 'counts'"):
+        ra_pbrl.reproduce_static(tmp_path / "out", quick=True, embedding="count",
+                                 progress=False)
+    with pytest.raises(InvalidParameterError, match=r"'embedding'.*'indicator'"):
+        ra_pbrl.run_one("static", 0.1, "PbOP", 0, 2, embedding="indicators")
+    assert not (tmp_path / "out").exists()
+
+
+def test_halfcheetah_bad_seeds(tmp_path):
+    from riskrl.errors import InvalidParameterError
+
+    if not reproduction_available("halfcheetah"):
+        pytest.skip("the halfcheetah reproduction is not available")
+    fn = get_reproduction("halfcheetah")
+    with pytest.raises(InvalidParameterError, match=r"'seeds' parameter of "
+                                                    r"reproduce\('halfcheetah'\)"):
+        fn(tmp_path / "out", quick=True, seeds=[-1], progress=False)
+    assert not (tmp_path / "out").exists()

@@ -35,6 +35,11 @@ BASE = {"algo": "icvar-rm", "env": "riskrl/TabularMDP-v0", "risk": "cvar:0.1", "
     ({"save_agent": "yes"}, r"key 'save_agent' must be a bool"),
     ({"env_kwargs": [1]}, r"key 'env_kwargs' must be a table"),
     ({"algo_kwargs": {"pbop": {"delta": 0.1}}}, r"\[algo_kwargs.pbop\] names an algorithm"),
+    # TOML has no null: config.toml could not be written
+    ({"algo_kwargs": {"weight_bound": None}}, r"key 'algo_kwargs.weight_bound' is null"),
+    ({"algo_kwargs": {"icvar-rm": {"delta": None}}}, r"key 'algo_kwargs.icvar-rm.delta' is null"),
+    ({"env_kwargs": {"sizes": [3, None]}}, r"key 'env_kwargs.sizes\[1\]' is null"),
+    ({"teacher_kwargs": {"temperature": None}}, r"key 'teacher_kwargs.temperature' is null"),
 ])
 def test_bad_configs_name_the_key(change, match):
     with pytest.raises(ConfigError, match=match):
@@ -94,3 +99,4 @@ def test_grid_order_ids_and_algo_kwargs():
     assert cell_id(changed) != cells[0]["cell_id"]
     # where a cell is stored (its index) does not change what it computes
     assert cell_id(dict(cells[0], index=99)) == cells[0]["cell_id"]
+

@@ -212,3 +212,90 @@ def test_crashed_worker_is_retried(tmp_path):
                           workers=1, quiet=True)
     cols = ["risk", "seed", "episode", "return", "regret"]
     pd.testing.assert_frame_equal(frame[cols], reference[cols])
+
+
+# a one-cell config of the stand-in (fast) for the run-directory checks below
+ONE = {"algo": STANDIN, "env": "riskrl/TabularMDP-v0", "risk": "cvar:0.2", "seed": 0,
+       "episodes": 6, "env_kwargs": TABULAR}
+
+
+def test_config_that_cannot_be_written_leaves_no_run_dir(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(TypeError, match="TOML"):
+        _rundir.prepare_run_dir(out, {"algo_kwargs": {"x": None}}, force=False)
+    assert not out.exists()  # no empty cells/ that would make the next command refuse --out
+
+
+def test_unreachable_ray_address_is_one_error_and_no_run_dir(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (optional extra riskrl[ray])")
+    from riskrl.errors import RiskrlError
+
+    def no_cluster(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance. Please specify the "
+                              "one to connect to by setting `--address` flag.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    out = tmp_path / "run"
+    with pytest.raises(RiskrlError, match=r"join the Ray cluster at --address 'auto': Could "
+                                          r"not find any running Ray instance"):
+        run_sweep(ONE, out, backend="ray", address="auto", quiet=True)
+    assert not out.exists()
+
+
+def test_save_agent_turned_on_saves_the_finished_cells_agents(tmp_path):
+    out = tmp_path / "run"
+    first = run_sweep({**ONE, "save_agent": False}, out, quiet=True)
+    assert not (out / "agents").exists()
+    again = run_sweep({**ONE, "save_agent": True}, out, quiet=True, force=True)
+    (cell,) = expand_grid(resolve_config({**ONE, "save_agent": True}))
+    assert (out / "agents" / cell["cell_id"]).is_dir()
+    pd.testing.assert_frame_equal(strip(again), strip(first))
+    summary = evaluate_run(out, n_episodes=5, seed=1, write=False)
+    assert summary["seed"].tolist() == [0] and summary["n"].tolist() == [5]
+    # now saved: the next run has nothing to do
+    cells = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*[0-9a-f].parquet")}
+    run_sweep({**ONE, "save_agent": True}, out, quiet=True)
+    assert all(p.stat().st_mtime_ns == t for p, t in cells.items())
+
+
+def _histograms(monkeypatch) -> dict:
+    import riskrl.experiments.plotting as plotting
+
+    seen: dict = {}
+    real = plotting.plot_return_histograms
+
+    def spy(hist, path, title=""):
+        seen.update(hist=hist, title=title)
+        return real(hist, path, title=title)
+
+    monkeypatch.setattr(plotting, "plot_return_histograms", spy)
+    return seen
+
+
+def test_plot_histogram_keeps_every_cell_of_an_episodes_axis(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    frame = run_sweep({**ONE, "episodes": [2, 10]}, out, quiet=True)
+    seen = _histograms(monkeypatch)
+    plot_run(out)
+    label = f"{STANDIN} cvar:0.2 episodes="
+    # the second half of each cell: episodes 0-1 of the 2-episode cell, 4-9 of the other
+    assert {k: len(v) for k, v in seen["hist"].items()} == {label + "2": 2, label + "10": 6}
+    tail = frame[(frame.episodes == 10) & (frame.episode >= 4)]["return"].to_numpy()
+    np.testing.assert_array_equal(seen["hist"][label + "10"], tail)
+
+
+def test_force_rerun_drops_stale_evaluate_files(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    run_sweep(ONE, out, quiet=True)
+    evaluate_run(out, n_episodes=4)
+    run_sweep(ONE, out, quiet=True)  # the same config: riskrl evaluate's files still hold
+    assert (out / "evaluate.parquet").is_file() and (out / "evaluate_summary.csv").is_file()
+    frame = run_sweep({**ONE, "seed": 1}, out, quiet=True, force=True)
+    assert not (out / "evaluate.parquet").exists()
+    assert not (out / "evaluate_summary.csv").exists()
+    seen = _histograms(monkeypatch)
+    plot_run(out)
+    assert "training returns, second half" in seen["title"]
+    (returns,) = seen["hist"].values()
+    np.testing.assert_array_equal(returns, frame[frame.episode >= 2]["return"].to_numpy())

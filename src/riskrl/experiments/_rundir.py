@@ -11,10 +11,14 @@
       cells/<id>.parquet     its training table               (written last: "finished")
       results.parquet        all finished cells, merged in grid order
       evaluation.parquet     all evaluation returns, merged in grid order (if any)
+      evaluate.parquet       riskrl evaluate's returns (+ evaluate_summary.csv); deleted
+                             when --force replaces the config
 
 Every file is written atomically (temp file + rename), and a cell counts as finished only
 when ``cells/<id>.parquet`` exists, so a process killed at any instant leaves either a
 finished cell or one that the next run redoes from scratch: no duplicate, no half cell.
+A cell finished without its agent (``save_agent = false``) is redone once a run asks for
+the agent (:func:`lacks_agent`).
 """
 
 from __future__ import annotations
@@ -33,11 +37,13 @@ from typing import Any
 from riskrl._io import atomic_write_bytes, read_json, write_json, write_parquet
 from riskrl.errors import InvalidParameterError
 
-__all__ = ["RunDirConflict", "prepare_run_dir", "finished_cells", "write_cell", "merge",
-           "read_cells", "DEPENDENCIES"]
+__all__ = ["RunDirConflict", "prepare_run_dir", "finished_cells", "lacks_agent", "write_cell",
+           "merge", "read_cells", "DEPENDENCIES", "EVALUATE_FILES"]
 
 DEPENDENCIES = ("numpy", "scipy", "pandas", "pyarrow", "gymnasium", "gym-anytrading",
                 "matplotlib", "typer", "tqdm", "ray", "torch", "mujoco")
+#: What ``riskrl evaluate`` writes into a run directory.
+EVALUATE_FILES = ("evaluate.parquet", "evaluate_summary.csv")
 
 
 class RunDirConflict(InvalidParameterError):
@@ -93,6 +99,7 @@ def prepare_run_dir(out: Path, config: dict[str, Any], *, force: bool,
     if out.exists() and not out.is_dir():
         raise RunDirConflict(f"--out {str(out)!r} exists and is not a directory.")
     cfg_path = out / "config.toml"
+    replaced = False
     if cfg_path.is_file():
         with open(cfg_path, "rb") as fh:
             old = _canon(tomllib.load(fh))
@@ -103,13 +110,18 @@ def prepare_run_dir(out: Path, config: dict[str, Any], *, force: bool,
                 f"{', '.join(diff)}). Re-run with --force to replace it (finished cells of "
                 "the new grid are kept), or choose another --out."
             )
+        replaced = bool(diff)
     elif out.is_dir() and any(out.iterdir()) and not force:
         raise RunDirConflict(
             f"Directory {str(out)!r} is not empty and is not a riskrl run directory (no "
             "config.toml). Choose another --out, or pass --force to write into it."
         )
+    text = dump_config(config)  # before creating anything: a failure leaves no half run dir
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(cfg_path, dump_config(config).encode())
+    atomic_write_bytes(cfg_path, text.encode())
+    if replaced:  # riskrl evaluate's outputs describe the agents of the old config
+        for name in EVALUATE_FILES:
+            (out / name).unlink(missing_ok=True)
     meta_path = out / "meta.json"
     created = read_json(meta_path).get("created") if meta_path.is_file() else None
     now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
@@ -135,6 +147,19 @@ def finished_cells(out: Path) -> set[str]:
         return set()
     return {p.name[: -len(".parquet")] for p in cells.glob("*.parquet")
             if not p.name.endswith(".eval.parquet") and not p.name.startswith(".")}
+
+
+def lacks_agent(out: Path, cell: dict[str, Any]) -> bool:
+    """Whether ``cell`` asks for its agent but finished without saving it (``--no-save-agent``).
+
+    Such a cell counts as unfinished, so that a rerun with ``save_agent = true`` saves it.
+    """
+    cid = cell["cell_id"]
+    if not cell["save_agent"] or (Path(out) / "agents" / cid).is_dir():
+        return False
+    record = Path(out) / "cells" / f"{cid}.json"
+    # an agent class without ``save`` leaves no folder even when asked: not a missing agent
+    return not record.is_file() or not read_json(record).get("save_agent", True)
 
 
 def write_cell(out: Path, cell: dict[str, Any], result: Any) -> None:

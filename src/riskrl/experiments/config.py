@@ -21,12 +21,14 @@ other value is shared by all cells::
     [teacher_kwargs]                    # the simulated preference teacher (PbRL algorithms)
     temperature = 1.0
 
-Keys may be written with ``-`` or ``_``. Grid keys: ``algo``, ``env``, ``risk``, ``seed``,
-``episodes``; the grid is their Cartesian product in that order (seed fastest). Seeds come
-either from the explicit ``seed`` axis (used as given: the agent's ``seed`` and the root of
-the cell's streams) or from ``n_seeds`` children of ``SeedSequence(root_seed)`` (child
-``i``'s first 32-bit word); the two are exclusive. Unknown keys, wrong types, unknown
-algorithms, environments or risk strings are errors naming the key (with "did you mean").
+Keys may be written with ``-`` or ``_``. Grid keys: ``algo``, ``env``, ``risk``,
+``episodes``, ``seed``; the grid is their Cartesian product in that order (seed fastest).
+Seeds come either from the explicit ``seed`` axis (used as given: the agent's ``seed`` and
+the root of the cell's streams) or from ``n_seeds`` children of ``SeedSequence(root_seed)``
+(child ``i``'s first 32-bit word); the two are exclusive. Unknown keys, wrong types, unknown
+algorithms, environments or risk strings are errors naming the key (with "did you mean"),
+and so is a null (``None``) inside a kwargs table: TOML has no null, so leave the key out to
+get the default.
 """
 
 from __future__ import annotations
@@ -200,6 +202,7 @@ def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any
     for key in ("env_kwargs", "algo_kwargs", "teacher_kwargs"):
         if not isinstance(cfg[key], dict):
             raise _fail(source, key, cfg[key])
+        _check_no_null(cfg[key], key, source)
         out[key] = copy.deepcopy(cfg[key])
     from riskrl.experiments.algorithms import ALGORITHMS
 
@@ -213,6 +216,23 @@ def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any
                 f"{out['algo']}.{hint}"
             )
     return out
+
+
+def _check_no_null(value: Any, where: str, source: str) -> None:
+    """Refuse a None anywhere in a kwargs table: config.toml could not hold it."""
+    if isinstance(value, dict):
+        children = [(f"{where}.{k}", v) for k, v in value.items()]
+    elif isinstance(value, list):
+        children = [(f"{where}[{i}]", v) for i, v in enumerate(value)]
+    else:
+        return
+    for inner, v in children:
+        if v is None:
+            raise ConfigError(
+                f"{source}: key {inner!r} is null, which TOML (config.toml) cannot hold. "
+                "Leave the key out to use its default, or give a value."
+            )
+        _check_no_null(v, inner, source)
 
 
 def _check_env(env_id: str, source: str) -> None:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from riskrl._validation import Interval, validate_parameter
+from riskrl.errors import InvalidParameterError
 
 __all__ = ["run_demo", "DEMO_EPISODES", "ROUTES_FILE"]
 
@@ -93,6 +94,12 @@ def run_demo(echo: Callable[[str], None] = print, out_dir: str | os.PathLike | N
     validate_parameter("seed", seed, [Interval(Integral, 0, None)], "run_demo")
     for a in alphas:
         validate_parameter("alphas", a, [Interval(Real, 0, 1, closed="right")], "run_demo")
+    folder = Path(out_dir) if out_dir is not None else Path.cwd()
+    if folder.exists() and not folder.is_dir():  # found now, not after a minute of training
+        raise InvalidParameterError(
+            f"The 'out_dir' parameter of run_demo must be a folder. Got {str(folder)!r}, which "
+            "is an existing file."
+        )
     cfg = dataclasses.replace(nav.FULL, n_episodes=int(n_episodes), n_eval=int(n_eval))
     env = nav._make_env(cfg)
     echo(f"RA-UCB on riskrl/RobotNavigation-v0: {n_episodes} training episodes per alpha "
@@ -118,7 +125,6 @@ def run_demo(echo: Callable[[str], None] = print, out_dir: str | os.PathLike | N
              f"{r['goal']:>7.0%}{r['fell']:>7.0%}{r['cliff_dist']:>12.2f}")
     echo("(return over the evaluation episodes; cliff dist = mean over episodes of the "
          "smallest distance to the cliff above its middle, x in [2, 10])")
-    folder = Path(out_dir) if out_dir is not None else Path.cwd()
     routes = nav.plot_routes(env, panels, folder / ROUTES_FILE, n_paths=25)
     echo(f"Route picture saved to {routes.resolve()}")
     _risk_table(echo)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from riskrl._validation import Interval, validate_parameter
+from riskrl._validation import InstanceOf, Interval, validate_parameter
 from riskrl.errors import InvalidParameterError
 
 __all__ = [
@@ -83,6 +83,8 @@ def evaluate_policy(
         The undiscounted return (or ``score``) of each episode.
     """
     validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)], "evaluate_policy")
+    validate_parameter("seed", seed, [Interval(Integral, 0, None),
+                                      InstanceOf(np.random.SeedSequence)], "evaluate_policy")
     if max_steps is not None:
         validate_parameter("max_steps", max_steps, [Interval(Integral, 1, None)],
                            "evaluate_policy")

@@ -8,14 +8,16 @@ varies, e.g. ``episodes``); a label's band is over its seeds.
 from __future__ import annotations
 
 import os
+from numbers import Integral
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from riskrl._validation import Interval, validate_parameter
 from riskrl.errors import InvalidParameterError
 
-__all__ = ["plot_run", "evaluate_run", "run_labels"]
+__all__ = ["plot_run", "evaluate_run", "run_labels", "cell_columns"]
 
 
 def run_labels(frame: Any) -> Any:
@@ -26,6 +28,15 @@ def run_labels(frame: Any) -> Any:
     if "episodes" in frame.columns:
         label = label + " episodes=" + frame["episodes"].astype(str)
     return label
+
+
+def cell_columns(frame: Any) -> list[str]:
+    """The columns that tell one cell's rows from another's: algo, env, risk, seed and any
+    other grid axis the table carries (e.g. ``episodes``)."""
+    from riskrl.experiments.runner import RESULT_COLUMNS
+
+    return ["algo", "env", "risk", "seed", *(c for c in frame.columns
+                                             if c not in RESULT_COLUMNS)]
 
 
 def _per_seed(frame: Any, column: str) -> dict[str, np.ndarray]:
@@ -61,7 +72,8 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
       ``max(1, n_episodes // 50)`` episodes), mean and 95% band over seeds;
     - ``return_histograms.png``: returns of the learned policies from ``evaluation.parquet``
       (cells with ``eval_episodes`` > 0) or, if none, of ``riskrl evaluate``'s
-      ``evaluate.parquet``, else the training returns of the last half of the episodes.
+      ``evaluate.parquet`` (deleted when ``--force`` replaces the run's config), else the
+      training returns of the last half of each cell's episodes.
 
     Parameters
     ----------
@@ -99,8 +111,8 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
             ev = _read(run_dir, name)
             break
     else:
-        ev = frame[frame["episode"] >= frame.groupby(["algo", "risk", "seed"])["episode"]
-                   .transform("max") // 2]
+        last = frame.groupby(cell_columns(frame))["episode"].transform("max")
+        ev = frame[frame["episode"] >= last // 2]
         title = "training returns, second half"
     ev = ev.assign(_label=run_labels(ev))
     hist = {str(k): g["return"].to_numpy() for k, g in ev.groupby("_label", sort=False)}
@@ -143,6 +155,8 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     from riskrl.experiments.algorithms import build_env, load_agent_class
     from riskrl.experiments.evaluation import evaluate_policy, summarize_returns
 
+    validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)], "evaluate_run")
+    validate_parameter("seed", seed, [Interval(Integral, 0, None)], "evaluate_run")
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"Run directory {str(run_dir)!r} does not exist.")

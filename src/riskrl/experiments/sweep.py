@@ -18,14 +18,16 @@ Backends
     ``ray.init(address=address)`` (``"auto"`` joins a running cluster; None starts a local
     instance with ``workers`` CPUs) unless Ray is already initialised; one task per cell
     with ``max_retries`` (retried when a worker process dies); results gathered on the
-    driver, so workers need no shared filesystem.
+    driver, so workers need no shared filesystem. Ray is joined before the run directory is
+    written, so an unreachable ``address`` is a one-line error that leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -111,38 +113,52 @@ def _run_local(todo: list[dict], workers: int, max_retries: int, start_method: s
                 os.environ[k] = v
 
 
-def _run_ray(todo: list[dict], workers: int | None, address: str | None, max_retries: int,
-             on_result: Callable, on_error: Callable, quiet: bool) -> None:
+@contextmanager
+def _ray_session(workers: int | None, address: str | None, quiet: bool) -> Iterator[Any]:
+    """Join or start Ray (unless already initialised) and shut down what was started."""
     try:
         import ray
     except ImportError:
         raise MissingDependencyError(
             "--backend ray needs Ray: pip install 'riskrl[ray]'."
         ) from None
-    owns = False
-    if not ray.is_initialized():
-        kwargs: dict[str, Any] = {"address": address, "include_dashboard": False,
-                                  "log_to_driver": not quiet}
-        if address is None and workers:
-            kwargs["num_cpus"] = workers
-        ray.init(**kwargs)
-        owns = True
+    if ray.is_initialized():
+        yield ray
+        return
+    kwargs: dict[str, Any] = {"address": address, "include_dashboard": False,
+                              "log_to_driver": not quiet}
+    if address is None and workers:
+        kwargs["num_cpus"] = workers
     try:
-        task = ray.remote(num_cpus=1, max_retries=max_retries)(execute_cell)
-        refs = {task.remote(cell): cell for cell in todo}
-        pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            for ref in ready:
-                try:
-                    result = ray.get(ref)
-                except Exception as exc:
-                    on_error(refs[ref], getattr(exc, "cause", None) or exc)
-                else:
-                    on_result(refs[ref], result)
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError) as exc:
+        where = "start a local Ray instance" if address is None else (
+            f"join the Ray cluster at --address {address!r}")
+        reason = " ".join(str(exc).split())  # Ray's message, on one line
+        raise RiskrlError(
+            f"--backend ray could not {where}: {reason} Start a cluster with `ray start "
+            "--head`, fix --address, or leave --address out to start a local instance."
+        ) from None
+    try:
+        yield ray
     finally:
-        if owns:
-            ray.shutdown()
+        ray.shutdown()
+
+
+def _run_ray(ray: Any, todo: list[dict], max_retries: int, on_result: Callable,
+             on_error: Callable) -> None:
+    task = ray.remote(num_cpus=1, max_retries=max_retries)(execute_cell)
+    refs = {task.remote(cell): cell for cell in todo}
+    pending = list(refs)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        for ref in ready:
+            try:
+                result = ray.get(ref)
+            except Exception as exc:
+                on_error(refs[ref], getattr(exc, "cause", None) or exc)
+            else:
+                on_result(refs[ref], result)
 
 
 def run_sweep(
@@ -212,32 +228,36 @@ def run_sweep(
     cells = expand_grid(resolved)
     out = Path(out_dir)
     done = _rundir.finished_cells(out)
-    todo = [c for c in cells if c["cell_id"] not in done]
+    todo = [c for c in cells if c["cell_id"] not in done or _rundir.lacks_agent(out, c)]
     check_cells(todo, source=str(config) if not isinstance(config, dict) else "config")
-    _rundir.prepare_run_dir(out, resolved, force=force,
-                            extra_meta={"backend": backend, "n_cells": len(cells)})
-    n_workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
-    failures: list[tuple[dict, BaseException]] = []
-    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc=f"sweep {out.name}",
-               unit="cell", disable=quiet, dynamic_ncols=True)
+    with ExitStack() as stack:
+        # Ray first: a cluster that cannot be reached leaves no run directory behind
+        ray = (stack.enter_context(_ray_session(workers, address, quiet))
+               if todo and backend == "ray" else None)
+        _rundir.prepare_run_dir(out, resolved, force=force,
+                                extra_meta={"backend": backend, "n_cells": len(cells)})
+        n_workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
+        failures: list[tuple[dict, BaseException]] = []
+        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc=f"sweep {out.name}",
+                   unit="cell", disable=quiet, dynamic_ncols=True)
 
-    def on_result(cell: dict, result: CellResult) -> None:
-        _rundir.write_cell(out, cell, result)
-        bar.update(1)
+        def on_result(cell: dict, result: CellResult) -> None:
+            _rundir.write_cell(out, cell, result)
+            bar.update(1)
 
-    def on_error(cell: dict, exc: BaseException) -> None:
-        failures.append((cell, exc))
-        bar.update(1)
+        def on_error(cell: dict, exc: BaseException) -> None:
+            failures.append((cell, exc))
+            bar.update(1)
 
-    try:
-        if todo and backend == "local":
-            _run_local(todo, n_workers, max_retries, start_method, on_result, on_error,
-                       progress=not quiet and n_workers == 1 and len(cells) == 1)
-        elif todo:
-            _run_ray(todo, workers, address, max_retries, on_result, on_error, quiet)
-    finally:
-        bar.close()
-        frame = _rundir.merge(out, cells)
+        try:
+            if todo and backend == "local":
+                _run_local(todo, n_workers, max_retries, start_method, on_result, on_error,
+                           progress=not quiet and n_workers == 1 and len(cells) == 1)
+            elif todo:
+                _run_ray(ray, todo, max_retries, on_result, on_error)
+        finally:
+            bar.close()
+            frame = _rundir.merge(out, cells)
     if failures:
         cell, exc = failures[0]
         raise SweepError(

@@ -132,9 +132,10 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     from riskrl._io import write_json, write_parquet
     from riskrl.experiments.plotting import plot_learning_curves, plot_return_histograms
     from riskrl.experiments.reproductions import save_outputs
+    from riskrl.experiments.reproductions._ra_ucb_common import check_seeds
 
     cfg = copy.deepcopy(QUICK if quick else FULL)
-    cfg["seeds"] = list(cfg["seeds"] if seeds is None else seeds)
+    cfg["seeds"] = check_seeds(seeds, cfg["seeds"], "reproduce('halfcheetah')")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start, cpu_start = time.perf_counter(), time.process_time()

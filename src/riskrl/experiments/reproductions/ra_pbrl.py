@@ -43,6 +43,7 @@ __all__ = ["reproduce_static", "reproduce_nested", "run_one", "ALPHAS", "ALGORIT
 
 ALPHAS = (0.05, 0.1, 0.2, 0.4)
 ALGORITHMS = ("RA-PbRL", "PbOP", "ICVaR-RLHF")
+EMBEDDINGS = ("counts", "indicator")
 
 
 def _streams(seed: int) -> list[np.random.Generator]:
@@ -50,10 +51,17 @@ def _streams(seed: int) -> list[np.random.Generator]:
     return [np.random.default_rng(c) for c in children]  # model, w*, teacher
 
 
+def _check_embedding(embedding: str, owner: str) -> None:
+    from riskrl._validation import StrOptions, validate_parameter
+
+    validate_parameter("embedding", embedding, [StrOptions(set(EMBEDDINGS))], owner)
+
+
 def _setting(seed: int, plant_risky_action: bool, embedding: str):
     from riskrl.envs.tabular import random_mdp
     from riskrl.preferences import visit_count_embedding, visited_indicator_embedding
 
+    _check_embedding(embedding, "ra_pbrl.run_one")
     g_model, g_w, g_teacher = _streams(seed)
     model = random_mdp(4, 3, 6, rng=g_model, stationary=True,
                        plant_risky_action=plant_risky_action)
@@ -151,10 +159,13 @@ def _reproduce(objective: str, out_dir: Any, quick: bool, seeds: Any, progress: 
 
     from riskrl._io import atomic_write_bytes, write_parquet
     from riskrl.experiments.plotting import plot_regret_curves
+    from riskrl.experiments.reproductions._ra_ucb_common import check_seeds
 
+    owner = f"reproduce('ra-pbrl-{objective}')"
+    seeds = check_seeds(seeds, range(2 if quick else 50), owner)
+    _check_embedding(embedding, owner)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = list(seeds) if seeds is not None else list(range(2 if quick else 50))
     alphas = tuple(alphas) if alphas is not None else ALPHAS
     K = int(n_episodes) if n_episodes is not None else (150 if quick else 1000)
     jobs = [(objective, a, algo, s, K, scale, plant_risky_action, embedding)
