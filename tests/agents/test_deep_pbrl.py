@@ -419,3 +419,24 @@ def test_check_agent_parameter_contract():
     check_agent(lambda e, seed: DeepPbRL(e, seed=seed, **TINY), env, n_episodes=1,
                 checks=["parameters", "invalid_parameters", "not_fitted"])
     env.close()
+
+
+def test_env_instance_kwargs_survive_save_and_load(tmp_path):
+    """An env passed as an instance is saved by id *and* its own kwargs: the loaded agent
+    evaluates on the same env (here one whose risk event pays +50 at every step)."""
+    import gymnasium
+
+    from riskrl.envs.halfcheetah import RiskyHalfCheetahEnv
+
+    env = gymnasium.make("riskrl/RiskyHalfCheetah-v0", risk_penalty=50.0, risk_prob=1.0,
+                         risk_velocity=-100.0)
+    agent = DeepPbRL(env_id=env, seed=1, **TINY)
+    agent.learn(1)
+    agent.save(tmp_path / "agent")
+    loaded = DeepPbRL.load(tmp_path / "agent")
+    assert loaded.env_id == "riskrl/RiskyHalfCheetah-v0"
+    assert loaded._env_spec()[1] == agent._env_spec()[1]
+    assert loaded._env_spec()[1]["risk_penalty"] == 50.0
+    np.testing.assert_array_equal(loaded.evaluate(2)["return"], agent.evaluate(2)["return"])
+    with pytest.raises(InvalidParameterError, match="has no spec"):
+        DeepPbRL(env_id=RiskyHalfCheetahEnv(horizon=20), **TINY).learn(1)

@@ -302,6 +302,7 @@ class _NoSimulator(gymnasium.Env):
         (dict(action_kernel=-np.eye(4)), InvalidParameterError, r"semi-definite"),
         (dict(risk="cvar:2"), InvalidParameterError, r"'risk'"),
         (dict(risk=VaR(0.1)), InvalidParameterError, r"not coherent.*allow_noncoherent"),
+        (dict(risk=CVaR), InvalidParameterError, r"'risk'.*Got <class"),  # the class itself
         (dict(seed=-1), InvalidParameterError, r"'seed'"),
     ],
 )
@@ -347,3 +348,23 @@ def test_tabular_act_refuses_states_outside_the_model():
     for bad in (3, -1, 1.5, True):
         with pytest.raises(InvalidParameterError, match="state .*\\[0, 2\\]"):
             agent.act(bad, 0)
+
+
+def test_load_checks_the_env(tmp_path):
+    model = random_mdp(2, 2, 3, 0)
+    agent = RAUCB(gymnasium.make("riskrl/TabularMDP-v0", model=model), kernel="onehot",
+                  n_samples=2)
+    agent.learn(3)
+    agent.save(tmp_path / "a")
+    back = RAUCB.load(tmp_path / "a", gymnasium.make("riskrl/TabularMDP-v0", model=model))
+    np.testing.assert_array_equal(back.q_values([0, 1], 1), agent.q_values([0, 1], 1))
+    with pytest.raises(InvalidParameterError, match=r"needs the environment.*load\(path, env\)"):
+        RAUCB.load(tmp_path / "a")
+    for other, needs in [(random_mdp(2, 3, 3, 0), "it has 3 actions"),
+                         (random_mdp(3, 2, 3, 0), "3 states; the saved agent needs 2 actions, "
+                                                  "horizon 3, 2 states"),
+                         (random_mdp(2, 2, 4, 0), "horizon 4")]:
+        with pytest.raises(InvalidParameterError, match=needs):
+            RAUCB.load(tmp_path / "a", gymnasium.make("riskrl/TabularMDP-v0", model=other))
+    with pytest.raises(InvalidParameterError, match="observations of shape \\(2,\\)"):
+        RAUCB.load(tmp_path / "a", SyntheticMDP(horizon=3))

@@ -64,3 +64,23 @@ def test_load_refuses_other_class(tmp_path):
     _Agent("E").save(tmp_path / "a")
     with pytest.raises(InvalidParameterError, match="holds a '_Agent' agent"):
         Other.load(tmp_path / "a", env="E")
+
+
+def test_load_of_missing_or_corrupt_files_names_the_file(tmp_path):
+    agent = _Agent("ENV", beta=0.5)
+    agent.learn(3)
+    with pytest.raises(FileNotFoundError, match="no saved agent at .*nowhere"):
+        _Agent.load(tmp_path / "nowhere", env="E")
+    cases = [("params.json", b"{bad", InvalidParameterError, "params.json' is not valid JSON"),
+             ("params.json", b"[1, 2]", InvalidParameterError, "a JSON object with 'class'"),
+             ("state.npz", b"xx", InvalidParameterError, "state.npz' is corrupt"),
+             ("state.npz", None, FileNotFoundError, "state.npz is missing"),
+             ("params.json", None, FileNotFoundError, "params.json is missing")]
+    for name, content, error, match in cases:
+        folder = agent.save(tmp_path / f"a_{len(list(tmp_path.iterdir()))}")
+        if content is None:
+            (folder / name).unlink()
+        else:
+            (folder / name).write_bytes(content)
+        with pytest.raises(error, match=match):
+            _Agent.load(folder, env="E")

@@ -10,6 +10,7 @@ arrays as ``.npz`` (no pickle); ``load`` rebuilds the agent from both.
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -18,8 +19,39 @@ import numpy as np
 
 from riskrl._io import read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
+from riskrl.errors import InvalidParameterError
 
 __all__ = ["BaseAgent", "History"]
+
+
+def _read_saved(path: Path, owner: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """``params.json`` (a dict with "class" and "params") and the arrays of ``state.npz`` of a
+    saved agent, or one clear error naming the folder (missing, unreadable or corrupt)."""
+    if not path.is_dir():
+        raise FileNotFoundError(f"{owner}.load: no saved agent at {str(path)!r} (no such folder).")
+    try:
+        meta = read_json(path / "params.json")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{owner}.load: {str(path)!r} is not a saved riskrl agent: "
+                                "params.json is missing.") from None
+    except (OSError, ValueError) as exc:  # JSONDecodeError is a ValueError
+        raise InvalidParameterError(f"{owner}.load: {str(path / 'params.json')!r} is not "
+                                    f"valid JSON ({exc}).") from None
+    try:
+        state = read_npz(path / "state.npz")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{owner}.load: {str(path)!r} is not a saved riskrl agent: "
+                                "state.npz is missing.") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # numpy reads junk as pickle
+        raise InvalidParameterError(
+            f"{owner}.load: {str(path / 'state.npz')!r} is corrupt: not a NumPy .npz archive of "
+            "plain arrays (riskrl never saves pickled data).") from None
+    if not (isinstance(meta, dict) and isinstance(meta.get("class"), str)
+            and isinstance(meta.get("params"), dict)):
+        raise InvalidParameterError(
+            f"{owner}.load: {str(path / 'params.json')!r} is not a saved riskrl agent's "
+            "parameters (a JSON object with 'class' and 'params').")
+    return meta, state
 
 
 @dataclass
@@ -116,19 +148,17 @@ class BaseAgent:
     def load(cls, path: str | os.PathLike, env: Any = None) -> BaseAgent:
         """Rebuild an agent saved by ``save``; ``env`` (or model) is passed back in."""
         path = Path(path)
-        meta = read_json(path / "params.json")
-        if meta.get("class") != cls.__name__:
-            from riskrl.errors import InvalidParameterError
-
+        meta, state = _read_saved(path, cls.__name__)
+        if meta["class"] != cls.__name__:
             raise InvalidParameterError(
-                f"{path} holds a {meta.get('class')!r} agent, not a {cls.__name__!r}."
+                f"{path} holds a {meta['class']!r} agent, not a {cls.__name__!r}."
             )
         params = {k: cls._param_from_json(k, v) for k, v in meta["params"].items()}
         first = next(iter(_init_parameter_names(cls)), None)
         if first in cls._not_saved_params:
             params[first] = env
         agent = cls(**params)
-        for name, value in read_npz(path / "state.npz").items():
+        for name, value in state.items():
             setattr(agent, name, value)
         agent._after_load()
         return agent

@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from riskrl.agents._kernel_ridge import quad_terms
 from riskrl.agents._kernels import StateKernel
+from riskrl.errors import InvalidParameterError
 
 __all__ = ["Layer", "grow", "export_state", "restore_state", "LoadedGroup", "RegretTracker"]
 
@@ -62,8 +63,25 @@ class Layer:
         self.n = n + 1
 
 
+def env_signature(env: Any) -> np.ndarray:
+    """What a saved Q needs of its env: ``[A, H, S, *obs_shape]`` (S = 0 for a Box space)."""
+    base = getattr(env, "unwrapped", env)
+    obs = env.observation_space
+    n_states = int(obs.n) if isinstance(obs, spaces.Discrete) else 0
+    shape = () if n_states else tuple(obs.shape)
+    return np.array([int(env.action_space.n), int(base.horizon), n_states, *shape],
+                    dtype=np.int64)
+
+
+def _describe(sig: np.ndarray) -> str:
+    A, H, S, *shape = (int(x) for x in sig)
+    space = f"{S} states" if S else f"observations of shape {tuple(shape)}"
+    return f"{A} actions, horizon {H}, {space}"
+
+
 def export_state(agent: Any) -> None:
     """Flatten the learned Q (centers, coefficients, factors) into agent attributes."""
+    agent.env_signature_ = env_signature(agent.env)
     c, ca, cg, cl, al, fac, meta = [], [], [], [], [], [], []
     for h, layer in enumerate(agent._layers):
         n = layer.n
@@ -88,7 +106,23 @@ def export_state(agent: Any) -> None:
 
 def restore_state(agent: Any) -> None:
     """Rebuild the layers of a loaded agent from the flat arrays (prediction only)."""
-    env, A = agent.env, int(agent.env.action_space.n)
+    env, owner = agent.env, type(agent).__name__
+    if env is None:
+        raise InvalidParameterError(
+            f"{owner}.load needs the environment the agent was trained on: "
+            f"{owner}.load(path, env).")
+    try:
+        sig = env_signature(env)
+    except (AttributeError, TypeError):
+        raise InvalidParameterError(
+            f"The env passed to {owner}.load must have a Discrete action space, a Box or "
+            f"Discrete observation space and a horizon. Got {env!r}.") from None
+    saved = getattr(agent, "env_signature_", None)  # (absent from files of older versions)
+    if saved is not None and not np.array_equal(np.asarray(saved), sig):
+        raise InvalidParameterError(
+            f"The env passed to {owner}.load does not match the one the agent was trained "
+            f"on: it has {_describe(sig)}; the saved agent needs {_describe(np.asarray(saved))}.")
+    A = int(env.action_space.n)
     agent.n_actions_ = A
     agent.horizon_ = int(agent.clip_.shape[1] - 1)
     obs = env.observation_space

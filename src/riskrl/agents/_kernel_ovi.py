@@ -84,7 +84,8 @@ class KernelOVI(BaseAgent):
     """Engine of RA-UCB and KOVI; subclasses set the constructor and the sample source."""
 
     _state_attributes = ("centers_", "center_actions_", "center_groups_", "center_layers_",
-                         "alpha_", "factors_", "factor_meta_", "clip_", "lam_", "action_kernel_")
+                         "alpha_", "factors_", "factor_meta_", "clip_", "lam_", "action_kernel_",
+                         "env_signature_")
     _observed_samples = False  # KOVI: the single observed transition is the sample
     _owner = "KernelOVI"
 

@@ -28,7 +28,8 @@ class RiskConstraint:
             except ValueError:
                 return False
             return True
-        return callable(value) and hasattr(value, "is_coherent")
+        # an instance, not the class itself (CVaR has is_coherent and is callable too)
+        return not isinstance(value, type) and callable(value) and hasattr(value, "is_coherent")
 
     def __str__(self) -> str:
         return "a riskrl.risk measure (e.g. CVaR(0.1)) or its string form (e.g. 'cvar:0.1')"

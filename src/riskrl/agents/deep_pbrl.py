@@ -301,6 +301,11 @@ class DeepPbRL(BaseAgent):
 
         if isinstance(self.env_id, gymnasium.Env):
             spec = self.env_id.spec
+            if spec is None:
+                raise InvalidParameterError(
+                    "The 'env_id' parameter of DeepPbRL must be an env id or an env made by "
+                    "gymnasium.make (DeepPbRL rebuilds n_envs copies from its spec). Got "
+                    f"{self.env_id!r}, which has no spec: pass its id (and env_kwargs).")
             env_id, kwargs = spec.id, dict(spec.kwargs)
         else:
             env_id, kwargs = self.env_id, {}
@@ -561,6 +566,8 @@ class DeepPbRL(BaseAgent):
     def _param_to_json(self, name: str, value: Any) -> Any:
         if name == "env_id" and isinstance(value, gymnasium.Env):
             return value.spec.id
+        if name == "env_kwargs" and isinstance(self.env_id, gymnasium.Env):
+            return self._env_spec()[1]  # the env's own kwargs too: load rebuilds it by id
         if isinstance(value, tuple):
             return list(value)
         return super()._param_to_json(name, value)
