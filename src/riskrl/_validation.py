@@ -40,7 +40,7 @@ class Interval:
 
     NaN never satisfies it, and neither do -inf and inf (an open end is unbounded, not a
     place for an infinite value: an infinite reward, bound or width only turns into an
-    overflow or a NaN later).
+    overflow or a NaN later), nor an int too large for a float (``10**400``).
     """
 
     type: type
@@ -53,7 +53,10 @@ class Interval:
             if not (self.type is Real and isinstance(value, np.floating | np.integer)):
                 if not (self.type is Integral and isinstance(value, np.integer)):
                     return False
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an int beyond the range of a float
+            return False
         if not math.isfinite(v):
             return False
         lo_ok = self.left is None or (
@@ -91,11 +94,16 @@ class StrOptions:
 
 @dataclass(frozen=True)
 class Options:
-    """A value among a fixed set (any hashable type)."""
+    """A value among a fixed set (any hashable type); an unhashable value (a list, an
+    array) is never among them."""
 
     options: tuple
 
     def is_satisfied_by(self, value: Any) -> bool:
+        try:
+            hash(value)
+        except TypeError:  # (``in`` would compare an array elementwise)
+            return False
         return value in self.options
 
     def __str__(self) -> str:
@@ -150,9 +158,11 @@ def validate_parameter(name: str, value: Any, constraints: list, owner: str) -> 
         if isinstance(c, StrOptions) and isinstance(value, str):
             hint = did_you_mean(value, c.options)
     msg = f"The {name!r} parameter of {owner} must be {allowed}. Got {value!r} instead.{hint}"
+    # a TypeError where only numbers are allowed and the value is none (a str included)
     numeric = any(isinstance(c, Interval) for c in constraints)
-    wrong_type = not isinstance(value, str | Real | np.generic) and numeric
-    if wrong_type and not any(isinstance(c, StrOptions | InstanceOf) for c in constraints):
+    other = any(isinstance(c, StrOptions | InstanceOf) for c in constraints)
+    number = isinstance(value, Real | np.generic) and not isinstance(value, str)
+    if numeric and not other and not number:
         raise InvalidParameterTypeError(msg)
     raise InvalidParameterError(msg)
 

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from riskrl._validation import (
+    InstanceOf,
     Interval,
+    Options,
     StrOptions,
     check_observations,
     check_random_state,
@@ -137,3 +139,36 @@ def test_check_observations_box_and_discrete():
     for bad in (3, -1, 1.5, np.nan, True, [[0]]):
         with pytest.raises(InvalidParameterError, match=r"A.act must be a state .*\[0, 2\]"):
             check_observations(bad, "A.act", n_states=3)
+
+
+def test_an_int_beyond_a_float_gets_the_parameter_message():
+    assert Interval(Integral, 1, None, closed="left").is_satisfied_by(10**400) is False
+    assert Interval(Real, 0, 1).is_satisfied_by(-(10**400)) is False
+    match = r"'n' parameter of X must be an int in \[1, inf\)"
+    with pytest.raises(InvalidParameterError, match=match):
+        validate_parameter("n", 10**400, [Interval(Integral, 1, None)], "X")
+
+
+@pytest.mark.parametrize("value", [np.array([0.5]), np.array(0.5), [0.5], {"a": 1}])
+def test_options_rejects_unhashable_values(value):
+    assert Options((0.5, 1.5)).is_satisfied_by(value) is False
+    match = r"'nu' parameter of X must be one of 0\.5, 1\.5"
+    with pytest.raises(InvalidParameterError, match=match):
+        validate_parameter("nu", value, [Options((0.5, 1.5))], "X")
+    assert Options((0.5, 1.5)).is_satisfied_by(np.float64(1.5)) is True
+
+
+def test_a_str_is_a_wrong_type_where_only_numbers_are_allowed():
+    for value in ("0.1", np.str_("0.1"), None, [0.1]):
+        with pytest.raises(InvalidParameterTypeError, match="'alpha' parameter of X must be"):
+            validate_parameter("alpha", value, [Interval(Real, 0, 1)], "X")
+    for value in (1.5, np.float32(2.0), True, np.int64(-1)):  # numbers out of range: a ValueError
+        with pytest.raises(InvalidParameterError) as info:
+            validate_parameter("alpha", value, [Interval(Real, 0, 1)], "X")
+        assert not isinstance(info.value, TypeError)
+    # where a str or an instance is allowed too, a wrong str is a wrong value
+    for constraints in ([Interval(Real, 0, 1), StrOptions({"auto"})],
+                        [Interval(Real, 0, 1), InstanceOf(np.random.Generator)]):
+        with pytest.raises(InvalidParameterError) as info:
+            validate_parameter("alpha", "0.1", constraints, "X")
+        assert not isinstance(info.value, TypeError)

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import linprog, minimize, minimize_scalar
+from scipy.optimize import brentq, linprog, minimize, minimize_scalar
 from scipy.special import logsumexp
 
 from riskrl.risk import (
@@ -178,3 +178,63 @@ def test_entropic_and_mean_variance_by_definition():
         m = (w * v).sum()
         assert MeanVariance(0.3)(v, w) == pytest.approx(m - 0.3 * (w * (v - m) ** 2).sum(),
                                                         abs=1e-10)
+
+
+def two_point_evar(eps, alpha):
+    """EVaR of Z in {0, 1} with weights proportional to (eps, 1), from the dual: the least
+    t = q(Z = 1) with KL((1 - t, t) || p) <= log(1/alpha), a 1-D root (brentq)."""
+    log_p0, log_p1 = math.log(eps) - math.log1p(eps), -math.log1p(eps)
+    a = math.log(1.0 / alpha)
+
+    def kl_minus_a(t):
+        low = (1.0 - t) * (math.log1p(-t) - log_p0) if t < 1.0 else 0.0
+        return low + (t * (math.log(t) - log_p1) if t > 0.0 else 0.0) - a
+
+    return brentq(kl_minus_a, 0.0, math.exp(log_p1), xtol=1e-300, rtol=1e-15, maxiter=500)
+
+
+def kl_divergence(q, p):
+    pos = q > 0
+    return float(np.sum(q[pos] * (np.log(q[pos]) - np.log(p[pos]))))
+
+
+@pytest.mark.parametrize("alpha", [1e-8, 0.5, 0.999])
+def test_evar_when_one_atom_off_the_minimum_holds_almost_all_the_mass(alpha):
+    """P(Z = min Z) from 1e-10 down to subnormal weights: the standard deviation is then
+    tiny next to the range (the scaled values once overflowed float32, and the tilted
+    weights at the root fall below 2^-1000)."""
+    v = np.array([0.0, 1.0])
+    for k in (10, 30, 55, 61, 66, 68, 70, 80, 150, 250, 300, 305, 310, 320, 323):
+        w = np.array([10.0**-k, 1.0])  # (normalised within the 1e-9 tolerance)
+        expected = two_point_evar(10.0**-k, alpha)
+        value = EVaR(alpha)(v, w)
+        assert value == pytest.approx(expected, abs=1e-12), k
+        assert 0.0 <= value <= 1.0
+        q = EVaR(alpha).envelope(v, w)
+        assert q.min() >= 0.0 and q.sum() == pytest.approx(1.0, abs=1e-15)
+        assert q[1] == pytest.approx(expected, abs=1e-12), k
+        assert kl_divergence(q, w / w.sum()) <= math.log(1.0 / alpha) * (1 + 1e-12) + 1e-12
+
+
+def test_evar_mass_concentrated_on_a_non_minimal_atom_against_1d_maximisation():
+    """Three atoms, the minimal one of weight eps, and a batch in which such rows sit next
+    to ordinary ones (each row is solved as if alone)."""
+    rng = np.random.default_rng(11)
+    v = np.array([0.0, 1.0, 2.0])
+    rows, weights = [], []
+    for eps in (1e-20, 1e-40, 1e-60, 1e-100, 1e-200):
+        for alpha in (1e-8, 0.5, 0.9):
+            w = np.array([eps, 0.5, 0.5 - eps])
+            assert EVaR(alpha)(v, w) == pytest.approx(evar_direct(v, w, alpha), abs=1e-10)
+            q = EVaR(alpha).envelope(v, w)
+            assert (q * v).sum() == pytest.approx(EVaR(alpha)(v, w), abs=1e-12)
+            assert kl_divergence(q, w) <= math.log(1 / alpha) * (1 + 1e-12) + 1e-12
+        rows.append(v)
+        weights.append(np.array([eps, 0.5, 0.5 - eps]))
+        rows.append(rng.normal(size=3))
+        weights.append(rng.dirichlet(np.ones(3)))
+    V, W = np.array(rows), np.array(weights)
+    alone = np.array([EVaR(0.3)(x, p) for x, p in zip(V, W)])
+    np.testing.assert_allclose(EVaR(0.3)(V, W), alone, rtol=0, atol=1e-13)
+    q = EVaR(0.3).envelope(V, W)
+    np.testing.assert_allclose((q * V).sum(-1), alone, rtol=0, atol=1e-12)

@@ -90,3 +90,26 @@ def test_cvar_one_is_the_mean_and_alpha_to_zero_is_the_min():
 def test_expectation_is_the_weighted_mean():
     v = np.array([[1.0, 2.0, 4.0]])
     assert Expectation()(v, [[0.5, 0.25, 0.25]])[0] == 2.0
+
+
+@pytest.mark.parametrize("order", [1e3, 1e8, 1e12, 1e16, 1e300])
+def test_mean_semideviation_envelope_for_large_order(order):
+    """Z in {1, 2, 3}, equal weights: d = (1, 0, 0), ||d||_s = 3^(-1/s), rho = 2 - 3^(-1/s)
+    and q = (1 + 2c, 1 - c, 1 - c) / 3 with c = 3^(-1/s) (kappa = 1); (d / ||d||_s)^(s-1),
+    a ratio rounded near 1 raised to a huge power, once gave q < 0 and sum(q v) != rho."""
+    rho = MeanSemideviation(1.0, order)
+    v = np.array([1.0, 2.0, 3.0])
+    c = 3.0 ** (-1.0 / order)
+    assert rho(v) == pytest.approx(2.0 - c, abs=1e-15)
+    q = rho.envelope(v)
+    np.testing.assert_allclose(q, [(1 + 2 * c) / 3, (1 - c) / 3, (1 - c) / 3], rtol=0, atol=1e-15)
+    assert q.min() >= 0.0 and q.sum() == pytest.approx(1.0, abs=1e-15)
+    assert (q * v).sum() == pytest.approx(rho(v), abs=1e-15)
+    # weighted, with ties at the largest deviation: q stays in the dual set
+    rng = np.random.default_rng(3)
+    v, w = np.array([0.0, 0.0, 1.0, 5.0, 2.0]), np.array([0.1, 0.2, 0.3, 0.3, 0.1])
+    q = rho.envelope(v, w)
+    assert q.min() >= 0.0 and q.sum() == pytest.approx(1.0, abs=1e-15)
+    assert (q * v).sum() == pytest.approx(rho(v, w), abs=1e-14)
+    others = rng.normal(size=(200, 5))
+    assert np.all(rho(others, np.broadcast_to(w, others.shape)) <= others @ q + 1e-12)

@@ -49,6 +49,28 @@ def test_bad_parameters(build, match):
         build()
 
 
+@pytest.mark.parametrize(
+    ("build", "exc", "match"),
+    [
+        (lambda: CVaR("0.1"), InvalidParameterTypeError,
+         r"'alpha' parameter of CVaR must be a float in \(0, 1\]\. Got '0\.1'"),
+        (lambda: EVaR(None), InvalidParameterTypeError, r"'alpha' parameter of EVaR"),
+        (lambda: CVaR(10**400), InvalidParameterError,
+         r"'alpha' parameter of CVaR must be a float in \(0, 1\]\. Got 1000"),
+        (lambda: MeanSemideviation(0.5, 10**400), InvalidParameterError,
+         r"'order' parameter of MeanSemideviation .* \[1, inf\)"),
+        (lambda: CVaR(1.5), InvalidParameterError, r"'alpha' parameter of CVaR"),
+    ],
+)
+def test_bad_parameter_error_types(build, exc, match):
+    """A str where a number is due is a TypeError; a number out of range (an int too large
+    for a float too) a ValueError."""
+    with pytest.raises(exc, match=match) as info:
+        build()
+    if exc is InvalidParameterError:
+        assert not isinstance(info.value, TypeError)
+
+
 V = np.array([[1.0, 2.0, 3.0], [0.0, -1.0, 5.0]])
 W = np.array([[0.2, 0.3, 0.5], [0.6, 0.2, 0.2]])
 

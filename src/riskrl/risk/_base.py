@@ -301,5 +301,8 @@ def float_param(x: Any) -> Any:
     if isinstance(x, bool):
         return x
     if isinstance(x, int | float | np.integer | np.floating):
-        return float(x)
+        try:
+            return float(x)
+        except OverflowError:  # an int beyond the range of a float: validation rejects it
+            return x
     return x

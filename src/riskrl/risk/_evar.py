@@ -10,7 +10,8 @@ So the supremum is attained iff ``alpha > P(Z = min Z)``; otherwise EVaR is ``mi
 How it is computed (``_evar_block``): rows are solved in blocks, transposed (atoms along
 axis 0, rows along axis 1) so that every per-row sum adds contiguous rows of the block (SIMD)
 and the per-row scalar work of the iteration is vectorised over the block. Each row is
-shifted and scaled, ``x = u / sigma``; the root is sought in float32 (twice as fast as
+shifted and scaled, ``x = u / sigma`` (sigma is raised to ``max u / 2^16`` where it is
+smaller: float32 would overflow); the root is sought in float32 (twice as fast as
 float64) until the steps are a few percent; EVaR is then the objective there, corrected to
 second order from one float64 pass (it is stationary at the root), and the envelope comes
 from the float64 iteration, whose first step usually meets its stopping rule. Each
@@ -48,6 +49,17 @@ _CHUNK = 2**19
 """Bytes per array in a chunk of a block (2048 rows of 64 atoms in float32), the unit of the
 passes over the atoms, so that their working arrays stay in cache."""
 _LOG2E = 1.0 / math.log(2.0)
+_P_TINY = 2.0**-900
+"""Below this ``P(Z = min Z)`` (possible with weights only), the exponentials of the passes
+are multiplied by a power of 2 (``_shift``): near the root, the tilted weights
+``p exp(-z x)`` are of the order of ``P(Z = min Z)``, and would otherwise be flushed to 0
+(below 2^-1000) or subnormal, with few significant bits."""
+_X_CAP = 2.0**16
+"""Largest scaled value ``x = u / sigma`` of a row (else it is scaled by ``max u / _X_CAP``
+instead): where sigma is tiny next to the range (one atom off the minimum holds almost all
+the mass), ``x`` and its powers in the moment sums would overflow float32 (``x^3`` beyond
+about 7e12) or lose float64's range. Equally weighted rows reach ``max u / sigma ~ sqrt(n)``
+at most, so the cap only acts on (extremely) skewed weights."""
 
 
 def _evar_rows(
@@ -97,36 +109,48 @@ def _evar_block(vb: NDArray, wb: NDArray | None, alpha: float, a: float, ws: _Wo
     W = W32 = None
     if wb is not None:
         W, W32 = ws.w[:, :k], ws.w32[:, :k]
-    m, p_min, mean, inv_sigma = _shift_and_scale(vb, wb, U, X, W, W32, ws.t, owner, v)
+    m, top, p_min, mean, inv_sigma, x_top = _shift_and_scale(vb, wb, U, X, W, W32, ws.t,
+                                                             owner, v)
     degenerate = alpha <= p_min
+    shift = None if W is None else _shift(p_min)  # (equal weights: p_min >= 1 / n)
     z = np.zeros(k)
     mu = mean if alpha == 1.0 else np.zeros(k)
     live = np.flatnonzero(~degenerate)
     if alpha < 1.0 and live.size:
         if live.size == k:  # no degenerate row: views instead of copies
             live = slice(None)
-        x_max = float(X.max())  # bounds z x in the passes of exp
+        x_max = float(x_top.max())  # bounds z x in the passes of exp
         z[live], mu[live] = _solve(
             U[:, live], None if W is None else W[:, live], X[:, live],
-            None if W is None else W32[:, live], p_min[live], a, x_max, ws, want_q)
+            None if W is None else W32[:, live], p_min[live], x_top[live], a, x_max, ws,
+            want_q, None if shift is None else shift[live])
         mu[live] /= inv_sigma[live]
-    Q = _tilted(U, W, z, degenerate) if want_q else None
-    return m + mu, Q
+    Q = _tilted(U, W, z, degenerate, shift) if want_q else None
+    value = m + mu  # min Z <= EVaR <= E Z <= max Z, up to rounding:
+    np.maximum(value, m, out=value)
+    if top is not None:  # (equal weights: E Z is below max Z by (max Z - min Z) / n)
+        np.minimum(value, top, out=value)
+    return value, Q
 
 
 def _shift_and_scale(vb: NDArray, wb: NDArray | None, U: NDArray, X: NDArray,
                      W: NDArray | None, W32: NDArray | None, T: NDArray, owner: str,
-                     v: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+                     v: NDArray
+                     ) -> tuple[NDArray, NDArray | None, NDArray, NDArray, NDArray, NDArray]:
     """Fill ``U`` with ``u / sigma`` (transposed; zero-weight atoms set to 0), ``X`` with
     its float32 copy and ``W``, ``W32`` with the weights, a chunk of the width of the
-    buffer ``T`` at a time (in cache).
+    buffer ``T`` at a time (in cache). Where ``max u / sigma > _X_CAP``, sigma is replaced
+    by ``max u / _X_CAP``.
 
-    Returns ``m = min Z``, ``p_min = P(Z = m)``, ``E u`` and ``1 / sigma`` per row. A
-    NaN or infinity in ``vb`` raises the error of ``check_finite(v)``.
+    Returns ``m = min Z``, ``max Z`` (with weights; else None), ``p_min = P(Z = m)``,
+    ``E u``, ``1 / sigma`` and ``max u / sigma`` per row (over the atoms of positive
+    weight; for equal weights, the largest of the block, a bound). A NaN or infinity in
+    ``vb`` raises the error of ``check_finite(v)``.
     """
     k, n = vb.shape
     scale = 1.0 / n if W is None else 1.0
     m, p_min, r1, r2 = (np.empty(k) for _ in range(4))
+    top = None if W is None else np.empty(k)
     inv_sigma = np.empty(k)
     for c in _chunks(k, T.shape[1]):
         u, x = U[:, c], X[:, c]
@@ -151,6 +175,7 @@ def _shift_and_scale(vb: NDArray, wb: NDArray | None, U: NDArray, X: NDArray,
             np.copyto(masked, u)
             np.copyto(masked, np.inf, where=p <= 0)
             m[c] = np.minimum.reduce(masked, axis=0)
+            top[c] = np.maximum.reduce(u, axis=0, where=p > 0, initial=-np.inf)
             u -= m[c]
             if not np.isfinite(_colsum(u)).all():  # also under zero weights: an error too
                 check_finite(v, owner)
@@ -177,13 +202,36 @@ def _shift_and_scale(vb: NDArray, wb: NDArray | None, U: NDArray, X: NDArray,
         inv_sigma[bad] *= t
         U[:, bad] *= t
         X[:, bad] = U[:, bad]
-    return m, p_min, r1, inv_sigma
+    if W is None and 4 * (n - 1) <= _X_CAP**2:  # max u / sigma <= 2 sqrt(n - 1) (Samuelson)
+        return m, None, p_min, r1, inv_sigma, np.full(k, float(X.max()))
+    x_top = np.maximum.reduce(X, axis=0).astype(np.float64)  # max u / sigma
+    wide = x_top > _X_CAP  # (inf where float32 overflowed)
+    if wide.any():
+        t = _X_CAP / np.max(U[:, wide], axis=0)
+        inv_sigma[wide] *= t
+        U[:, wide] *= t
+        X[:, wide] = U[:, wide]
+        x_top[wide] = _X_CAP
+    return m, top, p_min, r1, inv_sigma, x_top
 
 
-def _tilted(U: NDArray, W: NDArray | None, z: NDArray, degenerate: NDArray) -> NDArray:
+def _shift(p_min: NDArray) -> NDArray | None:
+    """Per row, the power of 2 by which ``exp(-z x)`` is multiplied in the passes (so that
+    ``P(Z = min Z) e`` is about 2^-200 at least: no flushed or subnormal terms near the
+    root, and no overflow of ``e x^3``), or None if no row needs one (``_P_TINY``)."""
+    tiny = p_min < _P_TINY
+    if not tiny.any():
+        return None
+    return np.where(tiny, np.floor(-np.log2(p_min)) - 200.0, 0.0)
+
+
+def _tilted(U: NDArray, W: NDArray | None, z: NDArray, degenerate: NDArray,
+            shift: NDArray | None) -> NDArray:
     """``q ∝ p exp(-z u)`` (transposed); ``p`` restricted to the minimal atoms where
     degenerate."""
     Q = np.multiply(U, -z)
+    if shift is not None:
+        Q += shift * math.log(2.0)
     np.exp(Q, out=Q)
     if W is not None:
         Q *= W
@@ -195,13 +243,15 @@ def _tilted(U: NDArray, W: NDArray | None, z: NDArray, degenerate: NDArray) -> N
 
 
 def _solve(U: NDArray, W: NDArray | None, X: NDArray, W32: NDArray | None, p_min: NDArray,
-           a: float, x_max: float, ws: _Workspace, want_q: bool) -> tuple[NDArray, NDArray]:
+           x_top: NDArray, a: float, x_max: float, ws: _Workspace, want_q: bool,
+           shift: NDArray | None) -> tuple[NDArray, NDArray]:
     """The tilt x* > 0 with ``KL(q_x || p) = a`` and EVaR (in units of sigma, of u), per
     column of ``U`` (``x = u / sigma``, sigma the standard deviation of u, atoms along
     axis 0, zero-weight atoms set to 0; ``W`` the weights, None for equal ones).
 
     Columns must be non-degenerate: ``a < -log p_min``. ``X`` and ``W32`` are float32
-    copies of ``U`` and ``W``, and ``x <= x_max``. The start is exact for a Gaussian in
+    copies of ``U`` and ``W``, ``x_top`` the largest ``x`` per column (or a bound) and
+    ``x <= x_max``; ``shift`` is that of ``_shift``. The start is exact for a Gaussian in
     ``Y = -log(1 - KL / K)``, ``K = -log p_min``: ``Y ~ x^2 / (2K)`` near 0, so
     ``x0 = sqrt(2 K Y*)``. The iteration runs in float32 until its steps are below
     ``_COARSE_STEP_RTOL``. For the envelope (``want_q``), it goes on in float64, usually
@@ -212,20 +262,22 @@ def _solve(U: NDArray, W: NDArray | None, X: NDArray, W32: NDArray | None, p_min
     K = -np.log(p_min)
     x0 = np.sqrt(-2.0 * K * np.log1p(-a / K))
     x = _iterate(X, W32, scale, p_min, a, x0, x_max, ws.e32, step_rtol=_COARSE_STEP_RTOL,
-                 rtol=1e-6, max_iter=_COARSE_MAX_ITER, want_mu=False)[0]
+                 rtol=1e-6, max_iter=_COARSE_MAX_ITER, want_mu=False, strict=False)[0]
     np.copyto(x, x0, where=~np.isfinite(x))  # (defensive: the float32 pass keeps x finite)
     if want_q:
-        return _iterate(U, W, scale, p_min, a, x, x_max, ws.e64)
-    value, ok = _objective(U, W, scale, a, x, x_max, ws.e64)
+        return _iterate(U, W, scale, p_min, a, x, x_max, ws.e64, shift=shift)
+    value, ok = _objective(U, W, scale, a, x, x_top, x_max, ws.e64, shift)
     bad = np.flatnonzero(~ok)
     if bad.size:  # not close enough to the root: the float64 iteration
         x[bad], value[bad] = _iterate(U[:, bad], None if W is None else W[:, bad], scale,
-                                      p_min[bad], a, x[bad], x_max, ws.e64)
+                                      p_min[bad], a, x[bad], x_max, ws.e64,
+                                      shift=None if shift is None else shift[bad])
     return x, value
 
 
 def _objective(U: NDArray, W: NDArray | None, scale: float, a: float, x: NDArray,
-               x_max: float, E: NDArray) -> tuple[NDArray, NDArray]:
+               x_top: NDArray, x_max: float, E: NDArray, shift: NDArray | None
+               ) -> tuple[NDArray, NDArray]:
     """EVaR (of u, in units of sigma) from the objective ``V(x) = -(L(x) + a) / x`` near its
     maximiser x*, ``L(x) = log E exp(-x u)``, with a mask of the columns where it is exact.
 
@@ -233,25 +285,39 @@ def _objective(U: NDArray, W: NDArray | None, scale: float, a: float, x: NDArray
     ``KL' = x var``): ``V(x*) = V(x) + var d^2 / (2x) + O(d^3)`` (as ``V' = (a - KL) / x^2``
     and ``V'' = -var / x`` there). That takes one pass and three column sums in float64,
     where the tilted mean ``E_{q_x*}[x] = V(x*)`` would take four and a converged x*, its
-    error being first order in x* - x. It is used where ``|d| <= _STEP_RTOL x`` (the
-    remainder is then of order _STEP_RTOL**3) and x > 1e-3 (the cancellation in ``L + a``
-    costs a relative 1e-16 / x).
+    error being first order in x* - x. The remainder is at most
+    ``var |d|^3 (3 + x R) / (6 x^2)`` (``KL'' = var - x k3`` and ``|k3| <= R var``, R the
+    largest x or a bound, ``x_top``): the value is used where that is below ``_RTOL R`` and
+    ``|d| <= _STEP_RTOL x`` (for a near-Gaussian row, the remainder is then of order
+    _STEP_RTOL**3; where one atom off the minimum holds almost all the mass, x R is large
+    and the float32 root is often not close enough) and where x > 1e-3 (the cancellation
+    in ``L + a`` costs a relative 1e-16 / x).
     """
-    S0, S1, S2 = _tilted_sums(U, W, x, x_max, E, third=False)[:3]
+    S0, S1, S2 = _tilted_sums(U, W, x, x_max, E, third=False, shift=shift)[:3]
     mu = S1 / S0
     var = S2 / S0 - mu * mu
     L = np.log(S0) + math.log(scale)
+    if shift is not None:
+        L -= shift * math.log(2.0)
     d = (a + x * mu + L) / (x * var)  # (a - KL) / KL', KL = -x mu - L
     value = -(L + a) / x + var * d * d / (2.0 * x)
-    ok = (np.abs(d) <= _STEP_RTOL * x) & (x > 1e-3) & np.isfinite(value)
+    ad = np.abs(d)
+    ok = (ad <= _STEP_RTOL * x) & (x > 1e-3) & np.isfinite(value)
+    xr = x * x_top
+    remainder = ad * ad
+    remainder *= ad
+    remainder *= var
+    remainder *= xr + 3.0  # 6 x^2 times the bound
+    ok &= remainder <= (6.0 * _RTOL) * x * xr
     return value, ok
 
 
 def _tilted_sums(X: NDArray, W: NDArray | None, z: NDArray, x_max: float, E: NDArray,
-                 third: bool = True) -> NDArray:
+                 third: bool = True, shift: NDArray | None = None) -> NDArray:
     """Rows ``(S0, S1, S2, S3)``: the column sums of ``p e x^j``, ``e = exp(-z x)``
     (``W = None``: ``p = 1``), in float64, computed a chunk at a time in the dtype of ``X``
-    (``E`` is the pass buffer); ``S3`` is left out (uninitialised) unless ``third``.
+    (``E`` is the pass buffer); ``S3`` is left out (uninitialised) unless ``third``. With
+    ``shift`` (float64 only), ``e = 2^shift exp(-z x)``.
 
     Where ``z x_max`` is large enough, ``e`` below 2^-100 (float32) or 2^-1000 (float64)
     is set to 0: subnormal numbers would slow the pass down tenfold, and the change to the
@@ -262,10 +328,12 @@ def _tilted_sums(X: NDArray, W: NDArray | None, z: NDArray, x_max: float, E: NDA
     S = np.empty((4, k))
     nz = (z * -_LOG2E).astype(X.dtype)  # exp(-z x) = exp2(x * nz); exp2 is faster
     floor = -100.0 if X.dtype == np.float32 else -1000.0
-    flush = k > 0 and nz.min() * x_max < floor
+    flush = shift is not None or (k > 0 and nz.min() * x_max < floor)
     for c in _chunks(k, E.shape[1]):
         x = X[:, c]
         e = np.multiply(x, nz[c], out=E[:, : x.shape[1]])
+        if shift is not None:
+            e += shift[c]
         if flush:
             np.copyto(e, -np.inf, where=e < floor)
         np.exp2(e, out=e)
@@ -280,12 +348,12 @@ def _tilted_sums(X: NDArray, W: NDArray | None, z: NDArray, x_max: float, E: NDA
     return S
 
 
-def _halley_step(S: NDArray, z: NDArray, c: NDArray, log_pmin: NDArray
-                 ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+def _halley_step(S: NDArray, z: NDArray, c: NDArray, log_pmin: NDArray, want_bend: bool
+                 ) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray, NDArray | None]:
     """The Halley step on ``Y(z) - Y* = c - log(K - KL)`` from the sums ``S`` of
     ``_tilted_sums`` at ``z`` (overwritten), with the tilted mean, variance and third
-    cumulant and ``K - KL``, computed in place where it is cheap (a temporary of a block's
-    length costs as much as an operation)."""
+    cumulant, ``K - KL`` and, if ``want_bend``, ``|Y'' / Y'|``, computed in place where it is
+    cheap (a temporary of a block's length costs as much as an operation)."""
     S[1:] /= S[0]
     S0, mu, m2, m3 = S  # S0 and the tilted moments E_q x^j
     var = mu * mu
@@ -310,19 +378,20 @@ def _halley_step(S: NDArray, z: NDArray, c: NDArray, log_pmin: NDArray
     d2 *= ig
     d1sq = np.multiply(d1, d1, out=ig)
     d2 += d1sq
+    bend = np.abs(d2 / d1) if want_bend else None
     d2 *= f
     den = np.multiply(d1sq, 2.0, out=d1sq)
     den -= d2
     step = np.multiply(f, d1, out=d2)
     step *= -2.0
     step /= den  # -2 f Y' / (2 Y'^2 - f Y'')
-    return step, mu, var, k3, gap
+    return step, mu, var, k3, gap, bend
 
 
 def _iterate(U: NDArray, W: NDArray | None, scale: float, p_min: NDArray, a: float,
              z: NDArray, x_max: float, E: NDArray, step_rtol: float = _STEP_RTOL,
-             rtol: float = _RTOL, max_iter: int = _MAX_ITER, want_mu: bool = True
-             ) -> tuple[NDArray, NDArray]:
+             rtol: float = _RTOL, max_iter: int = _MAX_ITER, want_mu: bool = True,
+             strict: bool = True, shift: NDArray | None = None) -> tuple[NDArray, NDArray]:
     """Safeguarded Halley iteration from ``z`` on the columns of ``U`` (float32 or float64).
 
     The root is sought for ``Y(z) = -log(1 - KL(z) / K) = Y*``, ``K = -log p_min`` the
@@ -331,30 +400,49 @@ def _iterate(U: NDArray, W: NDArray | None, scale: float, p_min: NDArray, a: flo
     degenerate one (``alpha`` just above ``p_min``). Its derivatives come from the tilted
     cumulants: ``KL' = z k2``, ``KL'' = k2 - z k3`` (``d k_j / dz = -k_{j+1}``). A bracket
     on z replaces any step that leaves it by bisection in log z (or by a factor 4 while the
-    upper side is open). A column stops when a step accepted inside the bracket is below
-    ``step_rtol * z`` (it is then taken, and mu moved by its Taylor expansion), or, after a
-    step that left the bracket, when ``|KL - a| <= rtol * a`` or the bracket has collapsed.
-    Converged columns are dropped once they are half of them. Returns ``z`` and the tilted
-    mean ``mu`` per column (uninitialised unless ``want_mu``).
+    upper side is open), and, if ``strict``, so does any step that does not halve the move
+    of z before the last one (the rule of Numerical Recipes' ``rtsafe``: far from the root,
+    where the tilted law is numerically all on the minimum or all off it, Y' and Y'' are
+    rounding noise and the steps could crawl). A column stops when a step accepted inside
+    the bracket is below ``step_rtol * z`` and, if ``strict``, below ``step_rtol`` times
+    the length ``|Y' / Y''|`` over which Y is nearly linear (``~ z`` for a near-Gaussian
+    row, ``~ z / K`` where one atom off the minimum holds almost all the mass), so that the
+    next error is of order ``step_rtol**3`` of that length (the step is then taken, and mu
+    moved by its Taylor expansion), or, after a step that left the bracket, when
+    ``|KL - a| <= rtol * a`` or the bracket has collapsed. Converged columns are dropped
+    once they are half of them. Returns ``z`` and the tilted mean ``mu`` per column
+    (uninitialised unless ``want_mu``). ``shift``: see ``_tilted_sums`` (float64 only).
     """
     K = -np.log(p_min)
     gap_star = K - a  # the root has K - KL = gap_star
     c = np.log(K) + np.log1p(-a / K)  # Y(z) - Y* = c - log(K - KL)
     log_pmin = np.log(p_min) - math.log(scale)  # the sums are not scaled
+    if shift is not None:  # but multiplied by 2^shift
+        log_pmin += shift * math.log(2.0)
     lo = np.zeros(z.shape)
     hi = np.full(z.shape, np.inf)
+    moves = np.full((2, z.size), np.inf)  # |change of z| at the last two iterations
+    z_old = z
     out = np.empty((2, z.size))  # z, mu
     idx = None  # output index of each column, once converged columns have been dropped
     active = None  # mask of the columns still iterating; None: all of them
     for it in range(max_iter):
-        S = _tilted_sums(U, W, z, x_max, E)
-        step, mu, var, k3, gap = _halley_step(S, z, c, log_pmin)
+        if strict and it > 0:
+            moves[1] = moves[0]
+            np.abs(z - z_old, out=moves[0])
+        S = _tilted_sums(U, W, z, x_max, E, shift=shift)
+        step, mu, var, k3, gap, bend = _halley_step(S, z, c, log_pmin, strict)
         below = gap > gap_star  # KL < a
         np.copyto(lo, z, where=below)
         np.copyto(hi, z, where=~below)
         z_new = z + step
         ok = (z_new > lo) & (z_new < hi)  # NaN fails
-        small = ok & (np.abs(step) <= step_rtol * z)
+        size = np.abs(step)
+        if strict and it > 1:  # a step must halve the move before last (rtsafe's rule)
+            ok &= size <= 0.5 * moves[1]
+        small = ok & (size <= step_rtol * z)  # relative to z and to the length |Y' / Y''|
+        if strict:
+            small &= size * bend <= step_rtol
         done = small
         if not ok.all():
             b = np.flatnonzero(~ok)
@@ -391,12 +479,14 @@ def _iterate(U: NDArray, W: NDArray | None, scale: float, p_min: NDArray, a: flo
             if n_active <= 0.5 * active.size:  # drop the converged columns
                 keep = np.flatnonzero(active)
                 idx = keep if idx is None else idx[keep]
-                z_new, lo, hi, c, gap_star, log_pmin = (
-                    x[keep] for x in (z_new, lo, hi, c, gap_star, log_pmin))
+                z_new, z, lo, hi, c, gap_star, log_pmin = (
+                    x[keep] for x in (z_new, z, lo, hi, c, gap_star, log_pmin))
+                moves = moves[:, keep]
+                shift = None if shift is None else shift[keep]
                 U = U[:, keep]
                 W = None if W is None else W[:, keep]
                 active = None
-        z = z_new
+        z_old, z = z, z_new
     return out[0], out[1]
 
 

@@ -44,7 +44,10 @@ class MeanSemideviation(RiskMeasure):
     Envelope (closed form of the subgradient): with ``d = (E Z - Z)^+`` and
     ``h = (d / ||d||_s)^(s-1)`` (``h = 1{d > 0}`` for s = 1),
     ``xi = 1 + kappa (h - E h)`` and ``q = p xi``; ``q >= 0`` because ``E h <= 1``
-    (Hoelder), and ``E[xi Z] = rho(Z)``. When Z is constant, ``q = p``.
+    (Hoelder), and ``E[xi Z] = rho(Z)``. When Z is constant, ``q = p``. It is computed as
+    ``h = r^(s-1) A^(-(s-1)/s)``, ``r = d / max d``, ``A = E r^s`` (``||d||_s = max d
+    A^(1/s)``): raising ``d / ||d||_s``, a ratio rounded near 1, to a large power s - 1
+    would amplify its rounding error.
 
     References
     ----------
@@ -66,31 +69,39 @@ class MeanSemideviation(RiskMeasure):
         self._validate()
 
     def _parts(self, v: NDArray, w: NDArray | None, owner: str):
+        """``E Z`` and ``d = (E Z - Z)^+`` (0 on zero-weight atoms)."""
         check_finite(v, owner)
         m = _mean(v, w)
         d = np.maximum(m[..., None] - v, 0.0)
         if w is not None:
             d = np.where(w > 0, d, 0.0)
-        s = self.order
-        if s == 1.0:
-            return m, d, _mean(d, w)
-        scale = d.max(axis=-1)  # scale before the power: no overflow for large s
-        safe = np.where(scale > 0, scale, 1.0)
-        dev = safe * _mean((d / safe[..., None]) ** s, w) ** (1.0 / s)
-        return m, d, np.where(scale > 0, dev, 0.0)
+        return m, d
+
+    def _scaled(self, d: NDArray, w: NDArray | None):
+        """``top = max d``, ``r = d / top`` and ``A = E r^s`` (r = A = 0 where d = 0): the
+        semideviation is ``top A^(1/s)``, scaled before the power (no overflow for large
+        s)."""
+        top = d.max(axis=-1)
+        r = d / np.where(top > 0, top, 1.0)[..., None]
+        return top, r, _mean(r**self.order, w)
 
     def _value(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
-        m, _, dev = self._parts(v, w, owner)
-        return m - self.kappa * dev
+        m, d = self._parts(v, w, owner)
+        if self.order == 1.0:
+            return m - self.kappa * _mean(d, w)
+        top, _, A = self._scaled(d, w)
+        return m - self.kappa * top * A ** (1.0 / self.order)
 
     def _envelope(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
-        _, d, dev = self._parts(v, w, owner)
-        if self.order == 1.0:
+        _, d = self._parts(v, w, owner)
+        s = self.order
+        if s == 1.0:
             h = (d > 0).astype(np.float64)
-        else:
-            safe = np.where(dev > 0, dev, 1.0)[..., None]
-            h = (d / safe) ** (self.order - 1.0)
+        else:  # (d / ||d||_s)^(s-1), with ||d||_s = top A^(1/s)
+            _, r, A = self._scaled(d, w)
+            h = r ** (s - 1.0) * (np.where(A > 0, A, 1.0) ** ((1.0 - s) / s))[..., None]
         xi = 1.0 + self.kappa * (h - _mean(h, w)[..., None])
+        np.maximum(xi, 0.0, out=xi)  # (rounding only: E h <= 1)
         p = 1.0 / v.shape[-1] if w is None else w
         return p * xi
 
