@@ -31,6 +31,8 @@ __all__ = [
     "get_params",
     "check_random_state",
     "check_observations",
+    "check_step",
+    "check_state",
 ]
 
 
@@ -274,3 +276,22 @@ def check_observations(observations: Any, owner: str, *, shape: tuple[int, ...] 
             f"The observation passed to {owner} must be finite (no NaN or inf). Got "
             f"{observations!r}.")
     return arr
+
+
+def check_step(step: Any, horizon: int, owner: str) -> int:
+    """``step`` as an int in ``[0, horizon)``, or an error naming it (bools refused)."""
+    if isinstance(step, bool) or not isinstance(step, Integral | np.integer) or not (
+            0 <= int(step) < horizon):
+        raise InvalidParameterError(
+            f"The 'step' passed to {owner} must be an int in [0, {horizon - 1}]. Got {step!r} "
+            "instead.")
+    return int(step)
+
+
+def check_state(observation: Any, n_states: int, owner: str) -> int:
+    """One state of a Discrete space (an int in ``[0, n_states)``), or an error naming it."""
+    if np.ndim(observation) != 0:
+        raise InvalidParameterError(
+            f"The observation passed to {owner} must be one state (an int) in "
+            f"[0, {n_states - 1}]. Got {observation!r}.")
+    return int(check_observations(observation, owner, n_states=n_states)[0])

@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from riskrl._validation import check_observations
+from riskrl._validation import check_observations, check_step
 from riskrl.agents._base import BaseAgent, History
 from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
@@ -456,12 +456,7 @@ class KernelOVI(BaseAgent):
             raise RiskrlError(f"This {type(self).__name__} is not trained: call learn() or load().")
 
     def _check_step(self, step: Any) -> int:
-        if isinstance(step, bool) or not isinstance(step, int | np.integer) or not (
-                0 <= int(step) < self.horizon_):
-            raise InvalidParameterError(
-                f"The 'step' passed to {type(self).__name__}.act must be an int in "
-                f"[0, {self.horizon_ - 1}]. Got {step!r} instead.")
-        return int(step)
+        return check_step(step, self.horizon_, f"{type(self).__name__}.act")
 
     def _greedy(self, q: np.ndarray, prio: np.ndarray) -> np.ndarray:
         best = q.max(axis=-1, keepdims=True)

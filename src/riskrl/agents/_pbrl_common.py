@@ -34,8 +34,9 @@ from riskrl._validation import (
     Interval,
     NoneOk,
     StrOptions,
-    check_observations,
     check_random_state,
+    check_state,
+    check_step,
     validate_parameter,
 )
 from riskrl.agents._base import BaseAgent, History
@@ -372,15 +373,9 @@ class PbRLBase(BaseAgent):
     def act(self, observation: Any, step: int) -> int:
         """Action of :meth:`policy` (tracks the episode's history; resets at step 0)."""
         tree = self.policy().tree
-        S, H, owner = self.trans_.S, self.trans_.H, f"{type(self).__name__}.act"
-        if isinstance(step, bool) or not isinstance(step, int | np.integer) or not 0 <= step < H:
-            raise InvalidParameterError(
-                f"The 'step' passed to {owner} must be an int in [0, {H - 1}]. Got {step!r}.")
-        if np.ndim(observation) != 0:
-            raise InvalidParameterError(
-                f"The observation passed to {owner} must be one state (an int) in [0, {S - 1}]. "
-                f"Got {observation!r}.")
-        s = int(check_observations(observation, owner, n_states=S)[0])
+        owner = f"{type(self).__name__}.act"
+        step = check_step(step, self.trans_.H, owner)
+        s = check_state(observation, self.trans_.S, owner)
         if step == 0 or getattr(self, "_act_step", None) != step - 1:
             self._act_node = 0
         else:

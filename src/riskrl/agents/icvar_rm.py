@@ -29,7 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from riskrl._validation import InstanceOf, Interval, NoneOk, check_observations, validate_parameter
+from riskrl._validation import (
+    InstanceOf,
+    Interval,
+    NoneOk,
+    check_state,
+    check_step,
+    validate_parameter,
+)
 from riskrl.agents._base import BaseAgent, History
 from riskrl.errors import InvalidParameterError, RiskrlError
 
@@ -212,12 +219,5 @@ class ICVaRRM(BaseAgent):
         if not hasattr(self, "q_"):
             raise RiskrlError("This ICVaRRM is not trained: call learn() or load().")
         H, S = self.q_.shape[:2]
-        if isinstance(step, bool) or not isinstance(step, int | np.integer) or not 0 <= step < H:
-            raise InvalidParameterError(
-                f"The 'step' passed to ICVaRRM.act must be an int in [0, {H - 1}]. Got {step!r}.")
-        if np.ndim(observation) != 0:
-            raise InvalidParameterError(
-                f"The observation passed to ICVaRRM.act must be one state (an int) in "
-                f"[0, {S - 1}]. Got {observation!r}.")
-        s = int(check_observations(observation, "ICVaRRM.act", n_states=S)[0])
-        return int(np.argmax(self.q_[int(step), s]))
+        step = check_step(step, H, "ICVaRRM.act")
+        return int(np.argmax(self.q_[step, check_state(observation, S, "ICVaRRM.act")]))
