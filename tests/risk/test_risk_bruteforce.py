@@ -91,7 +91,7 @@ def core_lp(v, w, g):
         (Distortion(np.sqrt), np.sqrt),
         (CVaR(0.3), lambda u: np.minimum(u / 0.3, 1.0)),
     ],
-    ids=repr,
+    ids=["wang", "power", "distortion-sqrt", "cvar"],  # (lambdas' reprs differ per process)
 )
 def test_distortion_envelopes_against_the_core_lp(rho, g):
     for v, w in small_cases(2):
