@@ -79,9 +79,8 @@ class RobotNavigationEnv(gymnasium.Env):
     nested CVaR_0.1 route furthest (under 1%), all reach the goal, and the grid resolutions
     0.1 and 0.05 agree. With the absorbing or restart cliff, bounded slip (0.3) makes falls
     avoidable at almost no cost: every optimal policy falls in under 0.2% (absorbing) or
-    1% (restart) of episodes, and
-    when the step cost is raised until falling pays, the absorbing cliff becomes an exit that
-    the risk-averse policies jump into at once.
+    1% (restart) of episodes, and when the step cost is raised until falling pays, the
+    absorbing cliff becomes an exit that the risk-averse policies jump into at once.
 
     Starting State
     --------------
