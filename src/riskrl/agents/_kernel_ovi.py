@@ -521,7 +521,9 @@ class KernelOVI(BaseAgent):
             obs, _ = env.reset(seed=self._env_seed if t == 0 else None)
             episode, total = [], 0.0
             for h in range(H):
-                a = int(self._greedy(self.q_values(np.asarray(obs)[None], h)[0], prio[h]))
+                # (the env's own observation: no input checks in the training loop)
+                q = self._q_matrix(h, self._scale(np.asarray(obs)[None]))[:, 0]
+                a = int(self._greedy(q, prio[h]))
                 nobs, r, term, trunc, _ = env.step(a)
                 episode.append((np.asarray(obs), a, float(r), np.asarray(nobs), bool(term)))
                 actions[t, h] = a

@@ -159,12 +159,13 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
 
     Rewards
     -------
-    ``r = f - ctrl_cost_weight * ||a||^2`` where ``f = forward_reward_weight * v`` (``v = dx/dt``
-    over the step; the weight is 1 by default) unless ``v > risk_velocity`` and ``U < risk_prob``
-    (``U ~ U(0, 1)`` drawn on every step), in which case ``f = risk_penalty``. ``info`` holds ``x_velocity``, ``reward_forward`` (the ``f``
-    paid), ``reward_forward_nominal`` (``v``), ``reward_ctrl``, ``risk_event`` (bool) and
-    ``risky`` (``v > risk_velocity``). ``reward_bounds`` are approximate (HalfCheetah's
-    velocity is unbounded in principle): with ``w = |forward_reward_weight|``,
+    ``r = f - ctrl_cost_weight * ||a||^2`` where ``f = forward_reward_weight * v``
+    (``v = dx/dt`` over the step; the weight is 1 by default) unless ``v > risk_velocity``
+    and ``U < risk_prob`` (``U ~ U(0, 1)`` drawn on every step), in which case
+    ``f = risk_penalty``. ``info`` holds ``x_velocity``, ``reward_forward`` (the ``f`` paid),
+    ``reward_forward_nominal`` (``v``), ``reward_ctrl``, ``risk_event`` (bool) and ``risky``
+    (``v > risk_velocity``). ``reward_bounds`` are approximate (HalfCheetah's velocity is
+    unbounded in principle): with ``w = |forward_reward_weight|``,
     ``(min(risk_penalty, -20 w) - 6 * ctrl_cost_weight, max(risk_penalty, 20 w))``, i.e.
     ``(-70.6, 20.0)`` by default, for speeds within +-20 m/s.
 
