@@ -103,3 +103,39 @@ def test_rows_product_fallbacks_and_checks(monkeypatch):
         _blas.rows_product(W, B[:29])
     with pytest.raises(ValueError, match=r"out must have shape \(2, 50\)"):
         _blas.rows_product(W, B, np.empty((2, 49)))
+
+
+# --- trmv_lower: F x and F^T x for a lower triangular F in a Fortran buffer ------------------
+
+@pytest.mark.parametrize("n", [1, 2, 9, 300])
+@pytest.mark.parametrize("trans", [False, True])
+def test_trmv_lower_equals_matmul_and_ignores_the_upper_triangle(n, trans, monkeypatch):
+    rng = np.random.default_rng(n)
+    buf = np.full((n + 5, n + 5), np.nan, order="F")  # spare capacity, as the factors keep
+    L = np.tril(rng.normal(size=(n, n))) + n * np.eye(n)
+    buf[:n, :n] = L
+    buf[:n, :n][np.triu_indices(n, 1)] = np.nan  # never read
+    F = buf[:n, :n]
+    x = rng.normal(size=n)
+    want = (L.T if trans else L) @ x
+    tol = dict(rtol=1e-13, atol=1e-13 * np.abs(L).sum())
+    np.testing.assert_allclose(_blas.trmv_lower(F, x.copy(), trans=trans), want, **tol)
+    monkeypatch.setattr(_blas, "_cblas_dtrmv", lambda: None)  # the fallback: same numbers
+    np.testing.assert_allclose(_blas.trmv_lower(F, x.copy(), trans=trans), want, **tol)
+
+
+def test_single_row_product_takes_gemv_and_matches_the_panels(monkeypatch):
+    """k = 1 is one dgemv; it equals the panel dgemm's numbers to rounding."""
+    if _blas._cblas_dgemv() is None or _blas._cblas_dgemm() is None:
+        pytest.skip("numpy's OpenBLAS symbols not found")
+    rng = np.random.default_rng(7)
+    buf = rng.normal(size=(300, 5000))
+    B, w = buf[:257, :4093], rng.normal(size=(1, 257))
+    calls = []
+    real = _blas._gemv_rows
+    monkeypatch.setattr(_blas, "_gemv_rows", lambda *a: calls.append(1) or real(*a))
+    got = _blas.rows_product(w, B)
+    assert calls == [1]
+    panels = np.empty((1, 4093))
+    _blas._gemm_panels(_blas._cblas_dgemm(), w, B, panels)
+    np.testing.assert_allclose(got, panels, rtol=1e-12, atol=1e-12)

@@ -113,11 +113,11 @@ def test_cache_dropped_mid_run_equals_cached():
                                    rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("resample", ["once", "every_episode"])
-def test_two_threads_give_the_same_numbers(resample, monkeypatch):
-    """n_jobs=2 splits the streamed products and the fresh tiles: the same actions, Q values
-    equal to 1e-12 (the two-row products round differently on threads: gemv vs gemm) and
-    bit for bit between two runs with n_jobs=2."""
+@pytest.mark.parametrize("resample, n_jobs", [("once", 2), ("once", 3), ("every_episode", 2)])
+def test_threads_give_the_same_numbers(resample, n_jobs, monkeypatch):
+    """n_jobs splits the streamed products (one column range per thread) and the fresh
+    tiles: the same actions, Q values equal to 1e-12 (the two-row products can round
+    differently at a range's seam) and bit for bit between two runs with the same n_jobs."""
     from riskrl.agents import _kernel_cache
 
     monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
@@ -125,11 +125,11 @@ def test_two_threads_give_the_same_numbers(resample, monkeypatch):
               resample=resample)
     one = RAUCB(SyntheticMDP(horizon=4), **kw)
     h1 = one.learn(60)
-    two = RAUCB(SyntheticMDP(horizon=4), n_jobs=2, **kw)
+    two = RAUCB(SyntheticMDP(horizon=4), n_jobs=n_jobs, **kw)
     h2 = two.learn(60)
     assert max(lay.R for lay in two._layers) > 2048  # more than one tile per block
     np.testing.assert_array_equal(h1.extra["actions"], h2.extra["actions"])
-    again = RAUCB(SyntheticMDP(horizon=4), n_jobs=2, **kw)
+    again = RAUCB(SyntheticMDP(horizon=4), n_jobs=n_jobs, **kw)
     again.learn(60)
     for h in range(4):
         np.testing.assert_allclose(one.q_values(PROBES, h), two.q_values(PROBES, h),

@@ -7,17 +7,23 @@ calls the CBLAS ``dtrmm`` of the OpenBLAS that numpy ships with through ``ctypes
 foreign calls release the GIL), and falls back to scipy's wrapper, with the same numbers,
 where that library or symbol is not found (another BLAS, another build).
 
-Two operations are offered:
+Three operations are offered:
 
+- :func:`trmv_lower`: ``F x`` or ``F^T x`` in place for a lower triangular F stored
+  column-major (a leading block of a Fortran buffer with spare capacity): reads the triangle
+  only, where numpy's product reads the full square, zeros included (the solves of the
+  incremental Cholesky factors, one per action block and step at every episode);
 - :func:`trmm_right_transposed`: ``Z = K F^T`` in place for a C-ordered K (N, n) and a lower
   triangular F (n, n) stored in Fortran order, i.e. ``Z^T = F K^T``;
 - :func:`rows_product`: ``W @ B`` for a few coefficient rows W (k, n) and a tall-and-wide
-  C-ordered block B (n, R), accumulated over panels of a few rows of B (``dgemm`` with
-  ``beta = 1``). The (k, R) output stays in L2 while each panel of B is read once from
-  memory. Measured here (OpenBLAS 0.3.31, one thread, blocks of 150-1000 x 30,000-50,000,
-  inside the solver): 11.5-13 GB/s for k = 2 and 12.5-14.5 GB/s for k = 1, against 14-16.5
-  GB/s for a numpy sum of the same bytes. numpy's ``W @ B`` for k = 2 (OpenBLAS's small-M
-  dgemm, which packs B first) reaches 7-9 GB/s.
+  C-ordered block B (n, R), reading B once: one ``dgemv`` for k = 1, and for k >= 2 a ``dgemm``
+  with ``beta = 1`` accumulated over panels of a few rows of B (the (k, R) output stays in L2
+  while each panel of B is read once from memory). Measured here (OpenBLAS 0.3.31, one
+  thread, blocks of 250 x 50,000, 15 Dec on a quiet machine): 13.8-14.8 GB/s for k = 1
+  (the panels: 12.9-14.6) and 12.5-13.2 GB/s for k = 2, against 16.4-16.8 GB/s for a numpy
+  sum of the same bytes. numpy's ``W @ B`` for k = 2 (OpenBLAS's small-M dgemm, which packs
+  B first) reaches 7-9 GB/s. The single call for k = 1 also needs no GIL between panels,
+  which matters when several threads stream at once.
 """
 
 from __future__ import annotations
@@ -29,10 +35,11 @@ from typing import Any
 import numpy as np
 from scipy.linalg.blas import dtrmm as _scipy_dtrmm
 
-__all__ = ["trmm_right_transposed", "rows_product", "nogil_available"]
+__all__ = ["trmm_right_transposed", "trmv_lower", "rows_product", "nogil_available"]
 
 # CBLAS enums
 _ROW_MAJOR, _RIGHT, _UPPER, _NO_TRANS, _NON_UNIT = 101, 142, 121, 111, 131
+_COL_MAJOR, _LOWER, _TRANS = 102, 122, 112
 _PREFIXES = (("scipy_cblas_", "64_", ctypes.c_int64), ("cblas_", "64_", ctypes.c_int64),
               ("scipy_cblas_", "", ctypes.c_int32), ("cblas_", "", ctypes.c_int32))
 PANEL_ROWS = 8
@@ -76,6 +83,78 @@ def _cblas_dgemm() -> Any:
     c_int, ptr, dbl = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
     return _find("dgemm", lambda bi: [c_int, c_int, c_int, bi, bi, bi, dbl, ptr, bi, ptr, bi,
                                       dbl, ptr, bi], _self_check_gemm)
+
+
+@lru_cache(maxsize=1)
+def _cblas_dgemv() -> Any:
+    c_int, ptr, dbl = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+    return _find("dgemv", lambda bi: [c_int, c_int, bi, bi, dbl, ptr, bi, ptr, bi, dbl, ptr,
+                                      bi], _self_check_gemv)
+
+
+def _gemv_rows(fn: Any, w: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
+    """``out = w @ B`` for one row w, a row-major B (n, R): one BLAS call (``B^T w``)."""
+    n, R = B.shape
+    fn(_ROW_MAJOR, _TRANS, n, R, 1.0, B.ctypes.data, max(1, B.strides[0] // 8), w.ctypes.data,
+       max(1, w.strides[0] // 8) if w.ndim == 1 else 1, 0.0, out.ctypes.data, 1)
+
+
+def _self_check_gemv(fn: Any) -> bool:
+    rng = np.random.default_rng(0)
+    w, B = rng.random(9), rng.random((9, 13))
+    out = np.full(11, np.nan)
+    _gemv_rows(fn, w, B[:, :11], out)
+    return bool(np.allclose(out, w @ B[:, :11], rtol=1e-13, atol=1e-13))
+
+
+@lru_cache(maxsize=1)
+def _cblas_dtrmv() -> Any:
+    c_int, ptr = ctypes.c_int, ctypes.c_void_p
+    return _find("dtrmv", lambda bi: [c_int, c_int, c_int, c_int, bi, ptr, bi, ptr, bi],
+                 _self_check_trmv)
+
+
+def _trmv(fn: Any, F: np.ndarray, x: np.ndarray, trans: bool) -> None:
+    n = F.shape[0]
+    fn(_COL_MAJOR, _LOWER, _TRANS if trans else _NO_TRANS, _NON_UNIT, n, F.ctypes.data,
+       max(1, F.strides[1] // 8) if n > 1 else 1, x.ctypes.data, 1)
+
+
+def _self_check_trmv(fn: Any) -> bool:
+    rng = np.random.default_rng(0)
+    buf = np.zeros((7, 7), order="F")
+    buf[:5, :5] = np.tril(rng.random((5, 5))) + np.eye(5)
+    F = buf[:5, :5]
+    x = rng.random(5)
+    y, z = x.copy(), x.copy()
+    _trmv(fn, F, y, False)
+    _trmv(fn, F, z, True)
+    return bool(np.allclose(y, F @ x, rtol=1e-13, atol=1e-13)
+                and np.allclose(z, F.T @ x, rtol=1e-13, atol=1e-13))
+
+
+def trmv_lower(F: np.ndarray, x: np.ndarray, trans: bool = False) -> np.ndarray:
+    """``F @ x`` (or ``F.T @ x`` with ``trans``) for a lower triangular F, in place in x.
+
+    Parameters
+    ----------
+    F : ndarray of shape (n, n), lower triangular, column-major (Fortran-ordered, or a leading
+        block of a Fortran-ordered buffer); its upper triangle is not read
+    x : ndarray of shape (n,), contiguous float64 (overwritten)
+
+    Returns
+    -------
+    x
+    """
+    fn = _cblas_dtrmv()
+    n = F.shape[0]
+    if fn is None or not (_column_major(F) and x.flags.c_contiguous and x.dtype == np.float64):
+        T = np.tril(F)
+        x[...] = (T.T if trans else T) @ x
+        return x
+    if n:
+        _trmv(fn, F, x, trans)
+    return x
 
 
 def _call(fn: Any, Finv: np.ndarray, K: np.ndarray) -> None:
@@ -123,11 +202,12 @@ def _self_check_gemm(fn: Any) -> bool:
 
 def nogil_available() -> bool:
     """Whether the GIL-free products are in use (else numpy's and scipy's wrappers)."""
-    return _cblas_dtrmm() is not None and _cblas_dgemm() is not None
+    return all(f() is not None for f in (_cblas_dtrmm, _cblas_dgemm, _cblas_dgemv, _cblas_dtrmv))
 
 
 def rows_product(W: np.ndarray, B: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``W @ B`` streaming B once, in panels of :data:`PANEL_ROWS` rows (GIL released).
+    """``W @ B`` streaming B once: one ``dgemv`` for a single row, else ``dgemm`` over panels
+    of :data:`PANEL_ROWS` rows of B (GIL released).
 
     Parameters
     ----------
@@ -150,13 +230,16 @@ def rows_product(W: np.ndarray, B: np.ndarray, out: np.ndarray | None = None) ->
         out = np.empty((k, R))
     if out.shape != (k, R):
         raise ValueError(f"out must have shape {(k, R)}, got {out.shape}")
-    fn = _cblas_dgemm()
+    fn = _cblas_dgemm() if k > 1 else _cblas_dgemv()
     arrays = (W, B, out)
     if (fn is None or n == 0 or R == 0 or k == 0
             or any(x.dtype != np.float64 or x.strides[1] != 8 or x.strides[0] < 8 * x.shape[1]
                    for x in arrays)):
         return np.matmul(W, B, out=out)
-    _gemm_panels(fn, W, B, out)
+    if k == 1:  # one BLAS call for the whole block: no GIL needed until it returns
+        _gemv_rows(fn, W[0], B, out[0])
+    else:
+        _gemm_panels(fn, W, B, out)
     return out
 
 

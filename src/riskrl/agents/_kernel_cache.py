@@ -10,9 +10,10 @@ reads the block once, front to back::
     c(x')     = v . block_g[:, x']               (the rank-one variance update of a new center)
 
 and both rows of the group that received a new center come from the same single pass
-(``dgemm`` accumulated over panels of eight block rows, :func:`riskrl.agents._blas.rows_product`).
-Measured here (OpenBLAS 0.3.31, one thread, inside the solver) that streams a block at
-11.5-13 GB/s for two rows and 12.5-14.5 GB/s for one, against 14-16.5 GB/s for a numpy sum.
+(``dgemm`` accumulated over panels of eight block rows; one ``dgemv`` for a block with a
+single row, :func:`riskrl.agents._blas.rows_product`). Measured here (OpenBLAS 0.3.31, one
+thread, inside the solver) that streams a block at 11.5-13 GB/s for two rows and 12.5-14.8
+GB/s for one, against 14-16.8 GB/s for a numpy sum.
 numpy's ``W @ block`` for two rows (a small-M dgemm that packs the block) reaches 7-9 GB/s,
 and a (next states x centers) layout with the coefficients as right-hand columns 8-10 GB/s.
 
@@ -33,7 +34,7 @@ from ._blas import rows_product
 __all__ = ["KernelCache", "SPLIT_MIN_STATES"]
 
 SPLIT_MIN_STATES = 8192
-"""Fewest kept next states for which the products are split across two threads."""
+"""Fewest kept next states for which the products are split across threads (``n_jobs``)."""
 
 
 class KernelCache:
@@ -110,25 +111,16 @@ class KernelCache:
                 self.blocks[g][: self.n[g], R0:R1] = Kg.T
         self.R = R1
 
-    def products(self, g: int, W: np.ndarray, pool: Any = None,
-                 out: np.ndarray | None = None) -> np.ndarray:
-        """``W @ block_g`` for W of shape (k, n_g): shape (k, R) (into ``out`` if given).
+    def products(self, g: int, W: np.ndarray, start: int, stop: int, out: np.ndarray
+                 ) -> np.ndarray:
+        """``W @ block_g[:, start:stop]`` for W of shape (k, n_g), into ``out`` (k, stop - start).
 
-        One pass over the block for all k rows: ``dgemm`` accumulated over panels of a few
-        block rows (:func:`riskrl.agents._blas.rows_product`), which streams the block at the
-        speed of a numpy sum for k = 1 and k = 2 alike. With a thread pool the columns are
-        split in two halves (at a multiple of 64 columns), one per thread. Splitting the
-        columns can change the rounding of the BLAS kernel at the seam, so results with and
-        without a pool agree to about 1e-15 relative, and bit for bit for a given ``n_jobs``.
+        One pass over those columns for all k rows (:func:`riskrl.agents._blas.rows_product`:
+        one ``dgemv`` for k = 1, ``dgemm`` accumulated over panels of a few block rows for
+        k >= 2), GIL released. Threads take disjoint column ranges; the rounding of a column
+        does not depend on the range it is in for k = 1 and can differ at about 1e-16
+        relative for k >= 2 (results are bit for bit the same for a given ``n_jobs``).
         """
-        block = self.blocks[g][: self.n[g], : self.R]
+        block = self.blocks[g][: self.n[g], start:stop]
         W = np.ascontiguousarray(W, dtype=np.float64).reshape(-1, self.n[g])
-        R = self.R
-        if out is None:
-            out = np.empty((W.shape[0], R))
-        if pool is None or R < SPLIT_MIN_STATES:
-            return rows_product(W, block, out)
-        half = (R // 2) // 64 * 64
-        list(pool.map(lambda se: rows_product(W, block[:, se[0]:se[1]], out[:, se[0]:se[1]]),
-                      ((0, half), (half, R))))
-        return out
+        return rows_product(W, block, out)

@@ -25,8 +25,11 @@ posterior variance at every cached next state (the variance is tracked, never re
 :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
 for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
 (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
-states and n centers, plus O(H t^2 / A) for the solves. With ``n_jobs=2`` the products run
-on two threads, one column half of the block each (the BLAS calls release the GIL).
+states and n centers, plus O(H t^2 / A) for the solves. Each group's optimistic values are
+folded into V_{h+1} straight after its product, while the rows are in cache. Everything at a
+kept next state is column-wise, so with ``n_jobs = k`` every block's columns are split in k
+ranges, one per thread (the calling thread takes one; the BLAS calls release the GIL): one
+hand-off per step.
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
@@ -55,12 +58,14 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
 from riskrl._validation import check_observations, check_step
+from riskrl.agents import _kernel_cache
 from riskrl.agents._base import BaseAgent, History
 from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
@@ -331,8 +336,8 @@ class KernelOVI(BaseAgent):
             return V_states[layer.rows[:R, 0].astype(np.intp)]
         Xn = nxt.Xc[:nn]
         if once and layer.cache is not None:
-            mu, s2 = self._cached_mu_s2(layer, nxt)
-        elif once:  # streamed: the kernel rows are recomputed, the variances still tracked
+            return self._cached_values(h, layer, nxt)
+        if once:  # streamed: the kernel rows are recomputed, the variances still tracked
             KA = self.action_kernel_
             cols, targets = [nxt.W_mu], []
             for g, v, coef in nxt.pending:
@@ -363,30 +368,68 @@ class KernelOVI(BaseAgent):
         # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
         return np.clip(q.max(axis=0), self.clip_[0, h + 1], self.clip_[1, h + 1])
 
-    def _cached_mu_s2(self, layer: _Layer, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
-        """mu (A, R) at the kept next states from the cache, one streamed pass per group, and
-        the tracked variances updated by the rank-one terms of step h + 1's new centers."""
-        KA, A, R = self.action_kernel_, self.n_actions_, layer.R
+    def _cached_values(self, h: int, layer: _Layer, nxt: _Layer) -> np.ndarray:
+        """V_{h+1} at the kept next states from the cache: per group one streamed pass gives
+        mu of the group's actions and the rank-one terms of step h + 1's new center, which
+        update the tracked variances; each action's optimistic value is then folded into the
+        running maximum while the product's rows are still in cache (rows of R values, no
+        (A, R) temporaries). Every part is column-wise, so with ``n_jobs`` threads each takes
+        one range of columns of every block (the calling thread one of them): one hand-off
+        per step, not per block."""
+        KA, R = self.action_kernel_, layer.R
         updates: dict[int, list] = {}
         for g, v, coef in nxt.pending:
             updates.setdefault(g, []).append((v, coef))
-        mu = work_array(self, "_work_mu", (A, R))
+        plan = []  # per group: its actions, coefficient rows W (or None) and update targets
         for g, acts in enumerate(self._group_actions):
-            if layer.cache.n[g] == 0:
-                mu[acts] = 0.0
-                continue
-            idx = nxt.idx(g)
-            W, targets = [nxt.alpha[idx][None] if self._delta else nxt.W_mu[idx].T], []
-            for v, coef in updates.get(g, ()):
-                for a in acts:
-                    W.append((v if self._delta else v * KA[a, nxt.ac[idx]])[None])
-                    targets.append((a, coef))
-            W = np.vstack(W) if len(W) > 1 else W[0]
-            out = layer.cache.products(g, W, self._pool,
-                                       work_array(self, "_work_products", (len(W), R)))
-            mu[acts] = out[: len(acts)]
-            _apply_variance_updates(layer, out[len(acts):], targets)
-        return mu, layer.s2[:, :R]
+            W, targets = None, []
+            if layer.cache.n[g]:
+                idx = nxt.idx(g)
+                rows = [nxt.alpha[idx] if self._delta else nxt.W_mu[idx].T]
+                for v, coef in updates.get(g, ()):
+                    for a in acts:
+                        rows.append(v if self._delta else v * KA[a, nxt.ac[idx]])
+                        targets.append((a, coef))
+                W = np.ascontiguousarray(np.vstack(rows))
+            plan.append((acts, g, W, targets))
+        V = work_array(self, "_work_V", (R,))
+        n_split = len(self._workers) + 1 if self._pool is not None else 1
+        if n_split == 1 or R < _kernel_cache.SPLIT_MIN_STATES:
+            self._values_range(layer, plan, 0, R, V, self._scratch_main)
+        else:
+            cuts = [R * i // n_split // 64 * 64 for i in range(n_split)] + [R]
+            futures = [self._pool.submit(self._values_range, layer, plan, cuts[i], cuts[i + 1],
+                                         V[cuts[i]: cuts[i + 1]], self._workers[i - 1])
+                       for i in range(1, n_split)]
+            self._values_range(layer, plan, 0, cuts[1], V[: cuts[1]], self._scratch_main)
+            for f in futures:
+                f.result()
+        # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
+        return np.clip(V, self.clip_[0, h + 1], self.clip_[1, h + 1], out=V)
+
+    def _values_range(self, layer: _Layer, plan: list, start: int, stop: int, V: np.ndarray,
+                      scratch: Any) -> None:
+        """The columns [start, stop) of :meth:`_cached_values` into ``V`` (its slice)."""
+        n = stop - start
+        q = work_array(scratch, "q", (n,))
+        R0 = min(max(layer.R_old - start, 0), n)  # columns cached before this episode
+        first = True
+        for acts, g, W, targets in plan:
+            out = None
+            if W is not None:
+                out = layer.cache.products(g, W, start, stop,
+                                           work_array(scratch, "products", (len(W), n)))
+                for c, (a, coef) in zip(out[len(acts):], targets, strict=True):
+                    c = c[:R0]  # s2[a] += coef * (k . v)^2 at the columns cached before
+                    c *= c
+                    c *= coef
+                    layer.s2[a, start: start + R0] += c
+            for j, a in enumerate(acts):  # mu = 0 for a group without centers
+                qa = self._optimistic(0.0 if out is None else out[j], layer.s2[a, start:stop],
+                                      out=V if first else q)
+                if not first:
+                    np.maximum(V, qa, out=V)
+                first = False
 
     def _fresh_mu_s2(self, rows: np.ndarray, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
         """mu and the unscaled variances (A, R) at fresh rows, per action block (delta kernel):
@@ -490,10 +533,14 @@ class KernelOVI(BaseAgent):
         n_jobs = self._n_threads()
         with blas_threads(1), ThreadPoolExecutor(n_jobs) if n_jobs > 1 else nullcontext() as pool:
             self._pool, self._tls = pool, threading.local()  # (tls: per-thread work arrays)
+            # per-range work arrays of the cached products: the caller's and one per worker
+            self._scratch_main = SimpleNamespace()
+            self._workers = [SimpleNamespace() for _ in range(n_jobs - 1)]
             try:
                 return self._learn(int(n_episodes), progress, callback)
             finally:
-                self._pool = self._tls = None
+                self._pool = self._tls = self._scratch_main = None
+                self._workers = []
 
     def _n_threads(self) -> int:
         n_jobs = getattr(self, "n_jobs", None)

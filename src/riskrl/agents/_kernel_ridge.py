@@ -40,7 +40,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.linalg.lapack import dtrtri, dtrtrs
 
-from riskrl.agents._blas import trmm_right_transposed
+from riskrl.agents._blas import trmm_right_transposed, trmv_lower
 
 __all__ = ["ExactGroup", "NystromGroup", "Update", "quad_terms"]
 
@@ -102,20 +102,21 @@ class _Cholesky:
         return inverse_factor(np.asfortranarray(self.Finv))
 
     def solve_lower(self, b: np.ndarray) -> np.ndarray:
-        """L^-1 b."""
-        return self.Finv @ b
+        """L^-1 b (a fresh array)."""
+        return trmv_lower(self.Finv, np.array(b, dtype=np.float64))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """A^-1 b = L^-T L^-1 b."""
+        """A^-1 b = L^-T L^-1 b (a fresh array; two triangular products, BLAS trmv, which
+        read the triangle of L^-1 only)."""
         Finv = self.Finv
-        return Finv.T @ (Finv @ b)
+        return trmv_lower(Finv, trmv_lower(Finv, np.array(b, dtype=np.float64)), trans=True)
 
     def border(self, b: np.ndarray, c: float) -> tuple[np.ndarray, float]:
         """Append the column ``b`` and diagonal ``c``; return ``(A^-1 b, Schur complement)``."""
         n = self.n
         Finv = self.Finv
-        l_vec = Finv @ b
-        w = Finv.T @ l_vec
+        l_vec = self.solve_lower(b)
+        w = trmv_lower(Finv, l_vec.copy(), trans=True)
         schur = float(c - l_vec @ l_vec)
         d = np.sqrt(max(schur, 1e-300))
         if n >= self._buf.shape[0]:
@@ -305,9 +306,15 @@ def quad_terms(inv_terms: list[tuple[np.ndarray, float]], Kc: np.ndarray,
     :mod:`riskrl.agents._blas`). Measured here for 60-600 centers and 2048 rows, trmm runs at
     42-62 GFLOP/s on one core against 13-23 for the triangular solve with F_i and 17-38 for
     dense products over row blocks of F_i^-1. With ``overwrite`` the last product runs in
-    place in a C-contiguous ``Kc``."""
+    place in a C-contiguous ``Kc``. A single row takes triangular matrix-vector products
+    (trmv) instead."""
     out = np.zeros(Kc.shape[0])
     if Kc.shape[0] == 0:
+        return out
+    if Kc.shape[0] == 1:  # one row (acting): triangular matrix-vector products
+        for Finv, c in inv_terms:
+            z = trmv_lower(Finv, np.array(Kc[0], dtype=np.float64))
+            out += c * (z @ z)
         return out
     for i, (Finv, c) in enumerate(inv_terms):
         last = overwrite and i == len(inv_terms) - 1 and Kc.flags.c_contiguous
