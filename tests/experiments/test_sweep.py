@@ -153,7 +153,7 @@ def test_kill_and_resume(tmp_path):
                                                         os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "riskrl.cli", "sweep", str(toml), "--out", str(out),
            "--workers", "2", "--quiet"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     workers: set[int] = set()
     while time.monotonic() < deadline and not _rundir.finished_cells(out):
