@@ -118,13 +118,17 @@ def _train(T: int, **kw) -> tuple[RAUCB, dict]:
         L = ag._layers
         streamed.append(sum(L[h].R * L[h + 1].n for h in range(len(L) - 1)) * 8)
 
+    s0 = resource.getrusage(resource.RUSAGE_SELF).ru_stime
     c0, t0 = time.process_time(), time.perf_counter()
     hist = agent.learn(T, callback=count)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    sys_s = resource.getrusage(resource.RUSAGE_SELF).ru_stime - s0
     count(agent, T)
     ret = hist.returns
     return agent, {
         "T": T, "wall_s": wall, "cpu_s": cpu, "bytes_streamed": float(sum(streamed)),
+        # system time: mostly the first touch of fresh pages (the kernel cache)
+        "sys_s": sys_s,
         "train_return_last_half": float(ret[T // 2:].mean()),
         "train_return_last_half_se": float(ret[T // 2:].std(ddof=1) / np.sqrt(T - T // 2)),
         "cache_gb": agent.cache_bytes_ / 1e9,
@@ -228,7 +232,7 @@ def main() -> None:
                 print(f"identical_actions: {res['identical_actions']}")
                 print(f"speedup_vs_reference: {res['speedup']:.1f}")
             if section == "exact_once":
-                print(f"exact_once_wall_s: {res['wall_s']:.1f}")
+                print(f"exact_once_wall_s: {res['wall_s']:.1f} (system time {res['sys_s']:.1f})")
                 print(f"floor_s: {res['floor_s']:.1f}")
                 print(f"floor_ratio: {res['floor_ratio']:.2f}")
             if section == "exact_once_2threads":

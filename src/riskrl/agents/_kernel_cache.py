@@ -117,9 +117,9 @@ class KernelCache:
 
         One pass over those columns for all k rows (:func:`riskrl.agents._blas.rows_product`:
         one ``dgemv`` for k = 1, ``dgemm`` accumulated over panels of a few block rows for
-        k >= 2), GIL released. Threads take disjoint column ranges; the rounding of a column
-        does not depend on the range it is in for k = 1 and can differ at about 1e-16
-        relative for k >= 2 (results are bit for bit the same for a given ``n_jobs``).
+        k >= 2), GIL released. Threads take disjoint column ranges; the BLAS kernels may round
+        a column near a range's ends differently (about 1e-16 relative), so results agree with
+        one thread's to rounding, and bit for bit for a given ``n_jobs``.
         """
         block = self.blocks[g][: self.n[g], start:stop]
         W = np.ascontiguousarray(W, dtype=np.float64).reshape(-1, self.n[g])
