@@ -412,18 +412,13 @@ class KernelOVI(BaseAgent):
         """The columns [start, stop) of :meth:`_cached_values` into ``V`` (its slice)."""
         n = stop - start
         q = work_array(scratch, "q", (n,))
-        R0 = min(max(layer.R_old - start, 0), n)  # columns cached before this episode
         first = True
         for acts, g, W, targets in plan:
             out = None
             if W is not None:
                 out = layer.cache.products(g, W, start, stop,
                                            work_array(scratch, "products", (len(W), n)))
-                for c, (a, coef) in zip(out[len(acts):], targets, strict=True):
-                    c = c[:R0]  # s2[a] += coef * (k . v)^2 at the columns cached before
-                    c *= c
-                    c *= coef
-                    layer.s2[a, start: start + R0] += c
+                _apply_variance_updates(layer, out[len(acts):], targets, start, stop)
             for j, a in enumerate(acts):  # mu = 0 for a group without centers
                 qa = self._optimistic(0.0 if out is None else out[j], layer.s2[a, start:stop],
                                       out=V if first else q)
@@ -615,12 +610,15 @@ class KernelOVI(BaseAgent):
         restore_state(self)
 
 
-def _apply_variance_updates(layer: _Layer, products: np.ndarray, targets: list) -> None:
+def _apply_variance_updates(layer: _Layer, products: np.ndarray, targets: list,
+                            start: int = 0, stop: int | None = None) -> None:
     """``s2[a] += coef * (k . v)^2`` at the next states that were cached before this episode,
-    for the rows ``products[j] = k . v_j`` and ``targets[j] = (a, coef)`` (products destroyed)."""
-    R0 = layer.R_old
+    for the rows ``products[j] = k . v_j`` over the columns [start, stop) and
+    ``targets[j] = (a, coef)`` (products destroyed)."""
+    stop = layer.R if stop is None else stop
+    n_old = min(max(layer.R_old - start, 0), stop - start)  # columns cached before
     for c, (a, coef) in zip(products, targets, strict=True):
-        c = c[:R0]
+        c = c[:n_old]
         c *= c
         c *= coef
-        layer.s2[a, :R0] += c
+        layer.s2[a, start: start + n_old] += c
