@@ -13,10 +13,14 @@ Sections (each runs in its own process, so its peak RSS is its own)::
                    same samples: identical actions? prints ``speedup_vs_reference: <x>``
     exact_once     T = 1000, resample="once": wall time vs the memory-traffic floor, i.e. the
                    bytes the exact method must stream once per episode (the kernel cache:
-                   live next states x centers of the next step, 8 bytes each) divided by the
-                   machine's streaming bandwidth measured in the same run (best of a numpy
-                   sum and a tiled BLAS product over 1 GiB, before and after, one thread,
-                   as the solver); prints ``floor_ratio: <wall / floor>``
+                   live next states x centers of the next step, 8 bytes each, less the
+                   groups of the last step that received no new center: their mu is
+                   tracked, so they are not read; counted by the agent,
+                   ``cache_bytes_read_``) divided by the machine's streaming bandwidth
+                   measured in the same run (best of a numpy sum and a tiled BLAS product
+                   over 1 GiB, before and after, one thread, as the solver); prints
+                   ``floor_ratio: <wall / floor>``, and the products' own time and in-run
+                   bandwidth
     exact_once_2threads  the same with n_jobs=2 (the cache products split over both cores);
                    its floor uses the best bandwidth of both cores reading together;
                    prints ``floor_ratio_2threads: <wall / floor>``
@@ -110,11 +114,32 @@ def evaluate(agent: RAUCB, n: int = 300, seed: int = 12345) -> tuple[float, floa
     return float(rets.mean()), float(rets.std(ddof=1) / np.sqrt(n))
 
 
+def _timed_products() -> list[float]:
+    """Wrap the cache products to add up their seconds and bytes ([seconds, bytes], summed
+    over threads): the in-run bandwidth of the streaming part, which the floor's best-case
+    bandwidth is compared with."""
+    from riskrl.agents import _kernel_cache
+
+    acc = [0.0, 0.0]
+    inner = _kernel_cache.rows_product
+
+    def timed(W, B, out=None):
+        t = time.perf_counter()
+        r = inner(W, B, out)
+        acc[0] += time.perf_counter() - t  # (one float add per product: no lock needed
+        acc[1] += 8.0 * B.shape[0] * B.shape[1]  # for a diagnostic figure)
+        return r
+
+    _kernel_cache.rows_product = timed
+    return acc
+
+
 def _train(T: int, **kw) -> tuple[RAUCB, dict]:
     agent = RAUCB(SyntheticMDP(), risk=RISK, **{**AGENT, **kw})
     streamed = []
+    products = _timed_products()
 
-    def count(ag: RAUCB, t: int) -> None:  # bytes the next backward pass streams
+    def count(ag: RAUCB, t: int) -> None:  # bytes of the whole caches at this backward pass
         L = ag._layers
         streamed.append(sum(L[h].R * L[h + 1].n for h in range(len(L) - 1)) * 8)
 
@@ -126,9 +151,16 @@ def _train(T: int, **kw) -> tuple[RAUCB, dict]:
     count(agent, T)
     ret = hist.returns
     return agent, {
-        "T": T, "wall_s": wall, "cpu_s": cpu, "bytes_streamed": float(sum(streamed)),
+        "T": T, "wall_s": wall, "cpu_s": cpu,
+        # the bytes the products read from the caches (the last step's groups without a new
+        # center are not read: their mu is tracked), and what reading every cache whole at
+        # every episode would be (the floor's bytes before the tracked last step)
+        "bytes_streamed": float(agent.cache_bytes_read_),
+        "bytes_whole_caches": float(sum(streamed)),
         # system time: mostly the first touch of fresh pages (the kernel cache)
         "sys_s": sys_s,
+        "products_s": products[0],
+        "products_gbs": products[1] / max(products[0], 1e-9) / 1e9,
         "train_return_last_half": float(ret[T // 2:].mean()),
         "train_return_last_half_se": float(ret[T // 2:].std(ddof=1) / np.sqrt(T - T // 2)),
         "cache_gb": agent.cache_bytes_ / 1e9,
@@ -165,6 +197,7 @@ def run_exact_once(T: int = 1000, n_jobs: int = 1) -> dict:
     ev = evaluate(agent)
     return {**res, "n_jobs": n_jobs, "bandwidth_gbs_before": bw0, "bandwidth_gbs_after": bw1,
             "floor_bandwidth_gbs": bw, "floor_s": floor, "floor_ratio": res["wall_s"] / floor,
+            "floor_whole_caches_s": res["bytes_whole_caches"] / (bw * 1e9),
             "floor_ratio_cpu": res["cpu_s"] / floor, "eval_return": ev}
 
 
@@ -232,8 +265,10 @@ def main() -> None:
                 print(f"identical_actions: {res['identical_actions']}")
                 print(f"speedup_vs_reference: {res['speedup']:.1f}")
             if section == "exact_once":
-                print(f"exact_once_wall_s: {res['wall_s']:.1f} (system time {res['sys_s']:.1f})")
-                print(f"floor_s: {res['floor_s']:.1f}")
+                print(f"exact_once_wall_s: {res['wall_s']:.1f} (system time {res['sys_s']:.1f};"
+                      f" products {res['products_s']:.1f} s at {res['products_gbs']:.1f} GB/s)")
+                print(f"floor_s: {res['floor_s']:.1f} (reading every cache whole:"
+                      f" {res['floor_whole_caches_s']:.1f})")
                 print(f"floor_ratio: {res['floor_ratio']:.2f}")
             if section == "exact_once_2threads":
                 print(f"exact_once_2threads_wall_s: {res['wall_s']:.1f}")

@@ -137,6 +137,37 @@ def test_threads_give_the_same_numbers(resample, n_jobs, monkeypatch):
         np.testing.assert_array_equal(again.q_values(PROBES, h), two.q_values(PROBES, h))
 
 
+@pytest.mark.parametrize("action_kernel, n_jobs", [("delta", None), ("delta", 2), ("dense", None)])
+def test_last_step_mu_is_tracked_exactly(action_kernel, n_jobs, monkeypatch):
+    """The last step's targets never change (resample="once"), so its mu at the kept next
+    states of step H - 2 is tracked by the rank-one updates of the new centers (only the
+    new center's group is read): it equals the product of the final coefficients with fresh
+    kernel rows, and the cache products read fewer bytes than the whole caches."""
+    from riskrl.agents import _kernel_cache
+
+    monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
+    KA = np.array([[1.0, 0.5, 0.2, 0.0], [0.5, 1.0, 0.5, 0.2],
+                   [0.2, 0.5, 1.0, 0.5], [0.0, 0.2, 0.5, 1.0]])
+    kw = dict(risk=CVaR(0.2), n_samples=30, beta=0.7, length_scale=0.25, seed=4,
+              action_kernel=KA if action_kernel == "dense" else "delta", n_jobs=n_jobs)
+    agent = RAUCB(SyntheticMDP(horizon=3, start=(0.75, 0.3)), **kw)  # near the goal
+    full = []  # bytes of both caches at each episode's backward pass
+
+    def count(ag, t):
+        L = ag._layers
+        full.append(8 * (L[0].R * L[1].n + L[1].R * L[2].n))
+
+    agent.learn(70, callback=count)
+    layer, last = agent._layers[1], agent._layers[2]
+    R = layer.R
+    Kx = agent._kernel(layer.rows[:R], last.Xc[: last.n])
+    mu = (Kx @ last.W_mu).T
+    assert (np.abs(mu).max(axis=1) > 0.02).all()  # every action has real values
+    np.testing.assert_allclose(layer.mu_fixed[:, :R], mu, rtol=1e-11, atol=1e-13)
+    if action_kernel == "delta":  # the other groups of the last step are not read
+        assert 0.4 * sum(full) < agent.cache_bytes_read_ < 0.8 * sum(full)
+
+
 def test_trained_agent_can_be_deep_copied():
     import copy
 

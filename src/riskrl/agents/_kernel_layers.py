@@ -43,6 +43,9 @@ class Layer:
         self.R_old = 0
         self.cache: Any = None  # KernelCache of (centers of step h + 1) x (kept next states)
         self.s2 = np.zeros((A, 8))  # tracked unscaled variances, one row per action
+        # tracked mu of step h + 1 at the kept next states, when h + 1 is the last step
+        self.mu_fixed: np.ndarray | None = None
+        self.y = np.zeros(0)  # the regression targets of the last backward pass
         self.pending: list[tuple[int, np.ndarray, float]] = []  # updates for layer h - 1
         self.alpha = np.zeros(0)
         self.W_mu = np.zeros((0, A))

@@ -25,7 +25,11 @@ posterior variance at every cached next state (the variance is tracked, never re
 :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
 for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
 (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
-states and n centers, plus O(H t^2 / A) for the solves. Each group's optimistic values are
+states and n centers, plus O(H t^2 / A) for the solves. The last step is the exception: its
+targets rho(r) never change, so its coefficients change only by each new center's rank-one
+term, and its mu at the kept next states of step H - 2 is tracked with the same products
+that update the variances; the groups without a new center are not read (about 1/12 less
+traffic at H = 10 with four balanced groups). Each group's optimistic values are
 folded into V_{h+1} straight after its product, while the rows are in cache. Everything at a
 kept next state is column-wise, so with ``n_jobs = k`` every block's columns are split in k
 ranges, one per thread (the calling thread takes one; the BLAS calls release the GIL): one
@@ -153,9 +157,12 @@ class KernelOVI(BaseAgent):
             per_layer = self._n_groups * per_group
         self._cached = self._resample() == "once" and not self._finite
         self.cache_bytes_ = 0  # peak bytes held by the caches
+        self.cache_bytes_read_ = 0  # bytes of the caches read by the products
         if self._cached:
             for layer in self._layers[:-1]:
                 layer.cache = KernelCache(self._n_groups, per_group, m * per_layer)
+            if H >= 2 and self._solver() == "exact":  # the last step's targets never change
+                self._layers[H - 2].mu_fixed = np.zeros((A, 8))
         ss = np.random.SeedSequence(self.seed)
         env_ss, sim_ss, tie_ss = ss.spawn(3)
         self._env_seed = int(env_ss.generate_state(1)[0])
@@ -254,6 +261,8 @@ class KernelOVI(BaseAgent):
             layer.rows = _grow(layer.rows, R1)
             if layer.s2.shape[1] < R1:
                 layer.s2 = _grow(layer.s2.T, R1).T.copy()
+                if layer.mu_fixed is not None:
+                    layer.mu_fixed = _grow(layer.mu_fixed.T, R1).T.copy()
             layer.rows[R0:R1] = rows
             layer.R = R1
             if self._finite:
@@ -313,7 +322,7 @@ class KernelOVI(BaseAgent):
             if h < H - 1:
                 V = self._next_values(h, layer, layers[h + 1], once)
                 values[layer.live[:n]] += V
-            y = self._rho(values)
+            y = layer.y = self._rho(values)
             alpha = np.zeros(n)
             for g, group in enumerate(layer.groups):
                 idx = layer.idx(g)
@@ -375,23 +384,32 @@ class KernelOVI(BaseAgent):
         running maximum while the product's rows are still in cache (rows of R values, no
         (A, R) temporaries). Every part is column-wise, so with ``n_jobs`` threads each takes
         one range of columns of every block (the calling thread one of them): one hand-off
-        per step, not per block."""
+        per step, not per block.
+
+        When step h + 1 is the last one (exact solver), its targets rho(r) never change, so
+        its mu is tracked like the variances (:meth:`_tracked_mu`): a group without a new
+        center is not read at all, except for the new columns."""
         KA, R = self.action_kernel_, layer.R
+        tracked = layer.mu_fixed is not None
         updates: dict[int, list] = {}
         for g, v, coef in nxt.pending:
             updates.setdefault(g, []).append((v, coef))
-        plan = []  # per group: its actions, coefficient rows W (or None) and update targets
+        plan = []  # per group: its actions, coefficient rows W (or None), update targets, gains
         for g, acts in enumerate(self._group_actions):
-            W, targets = None, []
+            W, targets, gains = None, [], []
             if layer.cache.n[g]:
                 idx = nxt.idx(g)
                 rows = [nxt.alpha[idx] if self._delta else nxt.W_mu[idx].T]
                 for v, coef in updates.get(g, ()):
+                    gain = -coef * float(v @ nxt.y[idx]) if tracked else 0.0
                     for a in acts:
                         rows.append(v if self._delta else v * KA[a, nxt.ac[idx]])
                         targets.append((a, coef))
+                        gains.append(gain)
                 W = np.ascontiguousarray(np.vstack(rows))
-            plan.append((acts, g, W, targets))
+                read = R if not tracked else (R - layer.R_old) + (layer.R_old if targets else 0)
+                self.cache_bytes_read_ += 8 * layer.cache.n[g] * read
+            plan.append((acts, g, W, targets, gains if tracked else None))
         V = work_array(self, "_work_V", (R,))
         n_split = len(self._workers) + 1 if self._pool is not None else 1
         if n_split == 1 or R < _kernel_cache.SPLIT_MIN_STATES:
@@ -413,18 +431,49 @@ class KernelOVI(BaseAgent):
         n = stop - start
         q = work_array(scratch, "q", (n,))
         first = True
-        for acts, g, W, targets in plan:
-            out = None
-            if W is not None:
-                out = layer.cache.products(g, W, start, stop,
-                                           work_array(scratch, "products", (len(W), n)))
-                _apply_variance_updates(layer, out[len(acts):], targets, start, stop)
+        for acts, g, W, targets, gains in plan:
+            mu = None
+            if gains is not None:
+                mu = self._tracked_mu(layer, g, acts, W, targets, gains, start, stop, scratch)
+            elif W is not None:
+                mu = layer.cache.products(g, W, start, stop,
+                                          work_array(scratch, "products", (len(W), n)))
+                _apply_variance_updates(layer, mu[len(acts):], targets, start, stop)
             for j, a in enumerate(acts):  # mu = 0 for a group without centers
-                qa = self._optimistic(0.0 if out is None else out[j], layer.s2[a, start:stop],
+                qa = self._optimistic(0.0 if mu is None else mu[j], layer.s2[a, start:stop],
                                       out=V if first else q)
                 if not first:
                     np.maximum(V, qa, out=V)
                 first = False
+
+    @staticmethod
+    def _tracked_mu(layer: _Layer, g: int, acts: np.ndarray, W: np.ndarray | None,
+                    targets: list, gains: list, start: int, stop: int, scratch: Any
+                    ) -> np.ndarray:
+        """mu of group g's actions at the columns [start, stop) when step h + 1 is the last.
+
+        Its targets rho(r) are fixed (``resample="once"``), so a new center z changes its mu
+        by the Gaussian-process update ``mu(x) += c(x) (y_z - mu(z)) / s`` with
+        ``c(x) = k(x) . v`` the products that also update the variances and
+        ``(y_z - mu(z)) / s = -coef (v . y)`` (the ``gains``); the other groups' mu do not
+        change. Columns kept before this episode are updated that way (only the new center's
+        group is read), the new ones get the product with the coefficients. Same numbers as
+        the full product to rounding (about 1e-15 relative, checked in the tests)."""
+        rows = slice(int(acts[0]), int(acts[-1]) + 1)  # a group's actions are contiguous
+        mu = layer.mu_fixed
+        if W is None:
+            return mu[rows, start:stop]
+        k = len(acts)
+        mid = min(max(layer.R_old, start), stop)  # columns [start, mid) were kept before
+        if len(W) > k and mid > start:
+            c = layer.cache.products(g, W[k:], start, mid,
+                                     work_array(scratch, "products", (len(W) - k, mid - start)))
+            for cj, (a, _), gain in zip(c, targets, gains, strict=True):
+                mu[a, start:mid] += gain * cj
+            _apply_variance_updates(layer, c, targets, start, mid)
+        if stop > mid:
+            layer.cache.products(g, W[:k], mid, stop, mu[rows, mid:stop])
+        return mu[rows, start:stop]
 
     def _fresh_mu_s2(self, rows: np.ndarray, nxt: _Layer) -> tuple[np.ndarray, np.ndarray]:
         """mu and the unscaled variances (A, R) at fresh rows, per action block (delta kernel):

@@ -134,6 +134,8 @@ class RAUCB(KernelOVI):
         The clipping bounds of Q_h.
     cache_bytes_ : int
         Size of the kernel cache (``resample="once"``).
+    cache_bytes_read_ : int
+        Bytes of the kernel cache read by the backward passes of the last ``learn``.
 
     Notes
     -----
