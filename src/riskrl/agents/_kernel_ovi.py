@@ -468,8 +468,9 @@ class KernelOVI(BaseAgent):
         if len(W) > k and mid > start:
             c = layer.cache.products(g, W[k:], start, mid,
                                      work_array(scratch, "products", (len(W) - k, mid - start)))
+            term = work_array(scratch, "term", (mid - start,))  # (no fresh pages)
             for cj, (a, _), gain in zip(c, targets, gains, strict=True):
-                mu[a, start:mid] += gain * cj
+                mu[a, start:mid] += np.multiply(cj, gain, out=term)
             _apply_variance_updates(layer, c, targets, start, mid)
         if stop > mid:
             layer.cache.products(g, W[:k], mid, stop, mu[rows, mid:stop])
