@@ -20,7 +20,8 @@ Sections (each runs in its own process, so its peak RSS is its own)::
                    measured in the same run (best of a numpy sum and a tiled BLAS product
                    over 1 GiB, before and after, one thread, as the solver); prints
                    ``floor_ratio: <wall / floor>``, and the products' own time and in-run
-                   bandwidth
+                   bandwidth beside a numpy sum's, probed every 50 episodes during the run
+                   (the probes' time is taken off the wall time)
     exact_once_2threads  the same with n_jobs=2 (the cache products split over both cores);
                    its floor uses the best bandwidth of both cores reading together;
                    prints ``floor_ratio_2threads: <wall / floor>``
@@ -134,19 +135,35 @@ def _timed_products() -> list[float]:
     return acc
 
 
-def _train(T: int, **kw) -> tuple[RAUCB, dict]:
+def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
+    """Train on the benchmark problem; with ``probe_every`` the machine's one-thread read
+    bandwidth is also measured during the run (a numpy sum over 256 MiB, best of two, after
+    every ``probe_every`` episodes; its time is taken off the wall and CPU times)."""
     agent = RAUCB(SyntheticMDP(), risk=RISK, **{**AGENT, **kw})
     streamed = []
     products = _timed_products()
+    probe = np.ones(2**25) if probe_every else None  # (touched before the clock starts)
+    probes, probe_time = [], [0.0, 0.0]
 
     def count(ag: RAUCB, t: int) -> None:  # bytes of the whole caches at this backward pass
         L = ag._layers
         streamed.append(sum(L[h].R * L[h + 1].n for h in range(len(L) - 1)) * 8)
+        if probe is not None and t % probe_every == probe_every - 1:
+            w0, c0 = time.perf_counter(), time.process_time()
+            best = np.inf
+            for _ in range(2):
+                s = time.perf_counter()
+                probe.sum()
+                best = min(best, time.perf_counter() - s)
+            probes.append(probe.nbytes / best / 1e9)
+            probe_time[0] += time.perf_counter() - w0
+            probe_time[1] += time.process_time() - c0
 
     s0 = resource.getrusage(resource.RUSAGE_SELF).ru_stime
     c0, t0 = time.process_time(), time.perf_counter()
     hist = agent.learn(T, callback=count)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    wall, cpu = wall - probe_time[0], cpu - probe_time[1]
     sys_s = resource.getrusage(resource.RUSAGE_SELF).ru_stime - s0
     count(agent, T)
     ret = hist.returns
@@ -161,6 +178,9 @@ def _train(T: int, **kw) -> tuple[RAUCB, dict]:
         "sys_s": sys_s,
         "products_s": products[0],
         "products_gbs": products[1] / max(products[0], 1e-9) / 1e9,
+        # one-thread numpy sums during the run (machine noise), if probed
+        "inrun_sum_gbs": probes,
+        "inrun_sum_gbs_median": float(np.median(probes)) if probes else None,
         "train_return_last_half": float(ret[T // 2:].mean()),
         "train_return_last_half_se": float(ret[T // 2:].std(ddof=1) / np.sqrt(T - T // 2)),
         "cache_gb": agent.cache_bytes_ / 1e9,
@@ -187,7 +207,7 @@ def run_reference(T: int = 120) -> dict:
 
 def run_exact_once(T: int = 1000, n_jobs: int = 1) -> dict:
     bw0 = bandwidth_gbs()
-    agent, res = _train(T, n_jobs=n_jobs)
+    agent, res = _train(T, probe_every=50, n_jobs=n_jobs)
     bw1 = bandwidth_gbs()
     # The floor uses the best bandwidth the solver's threads could reach: one thread's for
     # n_jobs=1, both cores' for n_jobs=2.
@@ -266,7 +286,9 @@ def main() -> None:
                 print(f"speedup_vs_reference: {res['speedup']:.1f}")
             if section == "exact_once":
                 print(f"exact_once_wall_s: {res['wall_s']:.1f} (system time {res['sys_s']:.1f};"
-                      f" products {res['products_s']:.1f} s at {res['products_gbs']:.1f} GB/s)")
+                      f" products {res['products_s']:.1f} s at {res['products_gbs']:.1f} GB/s;"
+                      f" numpy sum during the run {res['inrun_sum_gbs_median']:.1f} GB/s,"
+                      f" median)")
                 print(f"floor_s: {res['floor_s']:.1f} (reading every cache whole:"
                       f" {res['floor_whole_caches_s']:.1f})")
                 print(f"floor_ratio: {res['floor_ratio']:.2f}")
