@@ -69,16 +69,20 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bandwidth_gbs(n_bytes: int = 2**30) -> dict[str, float]:
-    """Read bandwidth (GB/s): numpy sum (one thread) and the tiled product the solver uses."""
-    a = np.ones((n_bytes // 8000) * 1000)
-    out = {}
+def sum_gbs(a: np.ndarray, repeats: int) -> float:
+    """One-thread read bandwidth (GB/s) of a numpy sum over ``a``, best of ``repeats``."""
     best = np.inf
-    for _ in range(4):
+    for _ in range(repeats):
         t = time.perf_counter()
         a.sum()
         best = min(best, time.perf_counter() - t)
-    out["sum"] = a.nbytes / best / 1e9
+    return a.nbytes / best / 1e9
+
+
+def bandwidth_gbs(n_bytes: int = 2**30) -> dict[str, float]:
+    """Read bandwidth (GB/s): numpy sum (one thread) and the tiled product the solver uses."""
+    a = np.ones((n_bytes // 8000) * 1000)
+    out = {"sum": sum_gbs(a, 4)}
     M = a.reshape(-1, 1000)
     W = np.ones((1000, 5))
     best = np.inf
@@ -150,12 +154,7 @@ def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
         streamed.append(sum(L[h].R * L[h + 1].n for h in range(len(L) - 1)) * 8)
         if probe is not None and t % probe_every == probe_every - 1:
             w0, c0 = time.perf_counter(), time.process_time()
-            best = np.inf
-            for _ in range(2):
-                s = time.perf_counter()
-                probe.sum()
-                best = min(best, time.perf_counter() - s)
-            probes.append(probe.nbytes / best / 1e9)
+            probes.append(sum_gbs(probe, 2))
             probe_time[0] += time.perf_counter() - w0
             probe_time[1] += time.process_time() - c0
 
