@@ -43,6 +43,7 @@ class Layer:
         self.R_old = 0
         self.cache: Any = None  # KernelCache of (centers of step h + 1) x (kept next states)
         self.s2 = np.zeros((A, 8))  # tracked unscaled variances, one row per action
+        self.bonus = np.zeros((A, 8))  # beta sqrt(s2 / lam) of the cached path, kept with s2
         # tracked mu of step h + 1 at the kept next states, when h + 1 is the last step
         self.mu_fixed: np.ndarray | None = None
         self.y = np.zeros(0)  # the regression targets of the last backward pass

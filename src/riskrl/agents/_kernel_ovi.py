@@ -204,12 +204,17 @@ class KernelOVI(BaseAgent):
     def _optimistic(self, mu: np.ndarray, s2: np.ndarray, out: np.ndarray | None = None
                     ) -> np.ndarray:
         """mu + beta sqrt(s2 / lam), elementwise (into ``out`` if given), before clipping."""
-        q = np.maximum(s2, 0.0, out=out)
-        q /= self.lam_
-        np.sqrt(q, out=q)
-        q *= self.beta
+        q = self._bonus(s2, out=out)
         q += mu
         return q
+
+    def _bonus(self, s2: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The exploration bonus beta sqrt(s2 / lam) (s2 clipped at 0 against rounding)."""
+        b = np.maximum(s2, 0.0, out=out)
+        b /= self.lam_
+        np.sqrt(b, out=b)
+        b *= self.beta
+        return b
 
     def _q_from(self, h: int, mu: np.ndarray, s2: np.ndarray) -> np.ndarray:
         """Eq. (9): clip(mu + beta sqrt(s2 / lam), lo_h, hi_h), elementwise (A, N)."""
@@ -261,6 +266,7 @@ class KernelOVI(BaseAgent):
             layer.rows = _grow(layer.rows, R1)
             if layer.s2.shape[1] < R1:
                 layer.s2 = _grow(layer.s2.T, R1).T.copy()
+                layer.bonus = _grow(layer.bonus.T, R1).T.copy()
                 if layer.mu_fixed is not None:
                     layer.mu_fixed = _grow(layer.mu_fixed.T, R1).T.copy()
             layer.rows[R0:R1] = rows
@@ -430,6 +436,7 @@ class KernelOVI(BaseAgent):
         """The columns [start, stop) of :meth:`_cached_values` into ``V`` (its slice)."""
         n = stop - start
         q = work_array(scratch, "q", (n,))
+        mid = min(max(layer.R_old, start), stop)  # columns [start, mid) were kept before
         first = True
         for acts, g, W, targets, gains in plan:
             mu = None
@@ -439,10 +446,22 @@ class KernelOVI(BaseAgent):
                 mu = layer.cache.products(g, W, start, stop,
                                           work_array(scratch, "products", (len(W), n)))
                 _apply_variance_updates(layer, mu[len(acts):], targets, start, stop)
-            for j, a in enumerate(acts):  # mu = 0 for a group without centers
-                qa = self._optimistic(0.0 if mu is None else mu[j], layer.s2[a, start:stop],
-                                      out=V if first else q)
-                if not first:
+            updated = {a for a, _ in targets}
+            for j, a in enumerate(acts):
+                # the bonus changes only where s2 did: the new columns, and the kept ones of
+                # the actions whose variances were just updated
+                lo = start if a in updated else mid
+                bonus = layer.bonus[a, start:stop]
+                if stop > lo:
+                    self._bonus(layer.s2[a, lo:stop], out=layer.bonus[a, lo:stop])
+                if mu is None:  # mu = 0 for a group without centers
+                    qa = bonus
+                else:
+                    qa = np.add(mu[j], bonus, out=V if first else q)
+                if first:
+                    if qa is not V:
+                        V[...] = qa
+                else:
                     np.maximum(V, qa, out=V)
                 first = False
 

@@ -33,6 +33,7 @@ Approximation. ICLR 2023 (the RKHS of z = (x, a)).
 from __future__ import annotations
 
 import contextlib
+import math
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -51,7 +52,7 @@ def work_array(holder: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
     """A float64 work array of ``shape`` kept as attribute ``name`` of ``holder`` (an object,
     or a ``threading.local`` for per-thread arrays), grown by doubling and reused across calls:
     fresh large arrays cost page faults at every call. Its contents are arbitrary."""
-    size = int(np.prod(shape))
+    size = math.prod(shape)  # (np.prod costs microseconds: this is called per block)
     buf = getattr(holder, name, None)
     if buf is None or buf.size < size:
         buf = np.empty(max(size, 2 * (0 if buf is None else buf.size)))
