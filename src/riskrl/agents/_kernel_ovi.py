@@ -190,16 +190,21 @@ class KernelOVI(BaseAgent):
             K *= self.action_kernel_[np.ix_(a1, a2)]
         return K
 
-    def _fresh_s2(self, nxt: _Layer, Kx: np.ndarray) -> np.ndarray:
-        """Unscaled posterior variances (A, rows) at rows whose kernel to nxt's centers is Kx."""
+    def _fresh_s2(self, nxt: _Layer, blocks: list[np.ndarray]) -> np.ndarray:
+        """Unscaled posterior variances (A, rows) at rows whose kernel to the centers of nxt's
+        group g is ``blocks[g]`` (C-contiguous; destroyed for the delta action kernel)."""
         KA = self.action_kernel_
-        s2 = np.empty((self.n_actions_, Kx.shape[0]))
+        s2 = np.empty((self.n_actions_, blocks[0].shape[0]))
         for g, group in enumerate(nxt.groups):
-            idx = nxt.idx(g)
+            Kg = blocks[g]
             for a in self._group_actions[g]:
-                Kc = Kx[:, idx] if self._delta else Kx[:, idx] * KA[a, nxt.ac[idx]]
-                s2[a] = KA[a, a] - group.quad(Kc, overwrite=True)  # Kc is a fresh copy
+                Kc = Kg if self._delta else Kg * KA[a, nxt.ac[nxt.idx(g)]]
+                s2[a] = KA[a, a] - group.quad(Kc, overwrite=True)
         return s2
+
+    def _group_blocks(self, nxt: _Layer, Kx: np.ndarray) -> list[np.ndarray]:
+        """The columns of Kx (rows x nxt's centers) of each group, as fresh arrays."""
+        return [Kx[:, nxt.idx(g)] for g in range(self._n_groups)]
 
     def _optimistic(self, mu: np.ndarray, s2: np.ndarray, out: np.ndarray | None = None
                     ) -> np.ndarray:
@@ -274,10 +279,13 @@ class KernelOVI(BaseAgent):
             if self._finite:
                 continue
             nxt = layers[h + 1]
-            Kx = self._kernel(rows, nxt.Xc[: nxt.n])
+            if self._delta:  # one kernel block per group (no full matrix, no column copies)
+                blocks = [self._kernel(rows, nxt.Xc[nxt.idx(g)]) for g in range(self._n_groups)]
+            else:
+                blocks = self._group_blocks(nxt, self._kernel(rows, nxt.Xc[: nxt.n]))
             if self._reserve(layer, None, R1):
-                layer.cache.add_states([Kx[:, nxt.idx(g)] for g in range(self._n_groups)])
-            layer.s2[:, R0:R1] = self._fresh_s2(nxt, Kx)
+                layer.cache.add_states(blocks)
+            layer.s2[:, R0:R1] = self._fresh_s2(nxt, blocks)  # (blocks destroyed)
 
     def _reserve(self, layer: _Layer, g: int | None, n_states: int) -> bool:
         """Make ``layer.cache`` hold one more center of group g (or none) and ``n_states``
@@ -378,7 +386,7 @@ class KernelOVI(BaseAgent):
                 e = min(s + step, R)
                 Kx = self._kernel(layer.rows[s:e], Xn)
                 mu[:, s:e] = (Kx @ nxt.W_mu).T
-                s2[:, s:e] = self._fresh_s2(nxt, Kx)
+                s2[:, s:e] = self._fresh_s2(nxt, self._group_blocks(nxt, Kx))
         q = self._optimistic(mu, s2, out=work_array(self, "_work_q", s2.shape))
         # V = max_a clip(q_a) = clip(max_a q_a): clip is monotone
         return np.clip(q.max(axis=0), self.clip_[0, h + 1], self.clip_[1, h + 1])
@@ -550,7 +558,7 @@ class KernelOVI(BaseAgent):
         layer = self._layers[h]
         Kx = self._kernel(X, layer.Xc[: layer.n])
         mu = (Kx @ layer.W_mu).T
-        return self._q_from(h, mu, self._fresh_s2(layer, Kx))
+        return self._q_from(h, mu, self._fresh_s2(layer, self._group_blocks(layer, Kx)))
 
     def act(self, observation: Any, step: int) -> int:
         """Greedy action of the current Q at ``step`` (0-based); ties to the lowest index."""
