@@ -168,6 +168,31 @@ def test_last_step_mu_is_tracked_exactly(action_kernel, n_jobs, monkeypatch):
         assert 0.4 * sum(full) < agent.cache_bytes_read_ < 0.8 * sum(full)
 
 
+@pytest.mark.parametrize("action_kernel, n_jobs", [("delta", None), ("delta", 2), ("dense", None)])
+def test_kept_bonus_and_variances_match_fresh_ones(action_kernel, n_jobs, monkeypatch):
+    """The cached path keeps beta sqrt(s2 / lam) per kept next state and recomputes it only
+    where s2 changed (new columns, actions whose variances were updated): after training it
+    is bit for bit the bonus of the tracked variances, and those equal fresh posterior
+    variances at the kept next states."""
+    from riskrl.agents import _kernel_cache
+
+    monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
+    KA = np.array([[1.0, 0.5, 0.2, 0.0], [0.5, 1.0, 0.5, 0.2],
+                   [0.2, 0.5, 1.0, 0.5], [0.0, 0.2, 0.5, 1.0]])
+    env = SyntheticMDP(horizon=4)
+    agent = RAUCB(env, risk=CVaR(0.2), n_samples=20, beta=0.8, length_scale=0.25, seed=2,
+                  action_kernel=KA if action_kernel == "dense" else "delta", n_jobs=n_jobs)
+    agent.learn(60)
+    for h in range(3):
+        layer, nxt = agent._layers[h], agent._layers[h + 1]
+        R = layer.R
+        s2 = layer.s2[:, :R]
+        np.testing.assert_array_equal(layer.bonus[:, :R], agent._bonus(s2.copy()))
+        Kx = agent._kernel(layer.rows[:R], nxt.Xc[: nxt.n])
+        fresh = agent._fresh_s2(nxt, agent._group_blocks(nxt, Kx))
+        assert fresh.min() < 0.5 and fresh.max() > 0.5  # visited and unvisited regions
+        np.testing.assert_allclose(s2, fresh, rtol=1e-9, atol=1e-11)
+
 def test_trained_agent_can_be_deep_copied():
     import copy
 
