@@ -453,7 +453,8 @@ class KernelOVI(BaseAgent):
         for acts, g, W, targets, gains in plan:
             mu = None
             if gains is not None:
-                mu = self._tracked_mu(layer, g, acts, W, targets, gains, start, stop, scratch)
+                mu = self._tracked_mu(layer, g, acts, W, targets, gains, start, mid, stop,
+                                      scratch)
             elif W is not None:
                 mu = layer.cache.products(g, W, start, stop,
                                           work_array(scratch, "products", (len(W), n)))
@@ -479,9 +480,10 @@ class KernelOVI(BaseAgent):
 
     @staticmethod
     def _tracked_mu(layer: _Layer, g: int, acts: np.ndarray, W: np.ndarray | None,
-                    targets: list, gains: list, start: int, stop: int, scratch: Any
+                    targets: list, gains: list, start: int, mid: int, stop: int, scratch: Any
                     ) -> np.ndarray:
-        """mu of group g's actions at the columns [start, stop) when step h + 1 is the last.
+        """mu of group g's actions at the columns [start, stop) when step h + 1 is the last
+        (the columns [start, mid) were kept before this episode).
 
         Its targets rho(r) are fixed (``resample="once"``), so a new center z changes its mu
         by the Gaussian-process update ``mu(x) += c(x) (y_z - mu(z)) / s`` with
@@ -495,7 +497,6 @@ class KernelOVI(BaseAgent):
         if W is None:
             return mu[rows, start:stop]
         k = len(acts)
-        mid = min(max(layer.R_old, start), stop)  # columns [start, mid) were kept before
         if len(W) > k and mid > start:
             c = layer.cache.products(g, W[k:], start, mid,
                                      work_array(scratch, "products", (len(W) - k, mid - start)))
