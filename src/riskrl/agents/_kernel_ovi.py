@@ -29,15 +29,14 @@ states and n centers, plus O(H t^2 / A) for the solves. The last step is the exc
 targets rho(r) never change, so its coefficients change only by each new center's rank-one
 term, and its mu at the kept next states of step H - 2 is tracked with the same products
 that update the variances; the groups without a new center are not read (about 1/12 less
-traffic at H = 10 with four balanced groups). Each group's optimistic values are
-folded into V_{h+1} straight after its product, while the rows are in cache; the exploration
-bonus beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
+traffic at H = 10 with four balanced groups). Each group's optimistic values are folded
+into V_{h+1} straight after its product, while the rows are in cache; the exploration bonus
+beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
 changed (the new columns, and the actions of the group that received the new center: one
 action in four for the delta kernel), so the other actions cost one addition and one maximum
-per kept next state. Everything at a
-kept next state is column-wise, so with ``n_jobs = k`` every block's columns are split in k
-ranges, one per thread (the calling thread takes one; the BLAS calls release the GIL): one
-hand-off per step.
+per kept next state. Everything at a kept next state is column-wise, so with ``n_jobs = k``
+every block's columns are split in k ranges, one per thread (the calling thread takes one;
+the BLAS calls release the GIL): one hand-off per step.
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
