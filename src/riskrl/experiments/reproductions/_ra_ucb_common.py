@@ -5,6 +5,7 @@
 - :func:`aggregate_runs`: per-group mean and 95% Student-t interval over seeds of any
   per-run statistic (the cells print as ``m [lo, hi]`` with
   :func:`riskrl.experiments.evaluation.format_table`).
+- :func:`train_kernel_agent`: RA-UCB or KOVI built from a reproduction's config and trained.
 - :func:`check_seeds`, :func:`risk_label`, :func:`new_figure`, :func:`save_figure`.
 
 References
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import io
 import os
+import time
 from collections.abc import Sequence
 from numbers import Integral, Real
 from pathlib import Path
@@ -30,7 +32,8 @@ from riskrl._io import atomic_write_bytes
 from riskrl._validation import Interval, validate_parameter
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
-__all__ = ["RandomStarts", "tail_stats", "aggregate_runs", "check_seeds", "risk_label",
+__all__ = ["RandomStarts", "tail_stats", "aggregate_runs", "train_kernel_agent",
+           "check_seeds", "risk_label",
            "new_figure", "save_figure", "TAIL_ALPHA"]
 
 #: Tail fraction of the CVaR column of every table (the papers' "lower tail").
@@ -161,6 +164,31 @@ def aggregate_runs(runs: Any, by: Sequence[str], metrics: Sequence[str],
             row[p] = float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else np.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def train_kernel_agent(env: Any, algo: str, risk: str, seed: int, cfg: Any,
+                       progress: bool = False) -> tuple[Any, float]:
+    """Build RA-UCB (``algo="ra-ucb"``) or KOVI (``"kovi"``) on ``env`` from a reproduction's
+    config (its ``beta``, ``length_scale``, ``n_samples``, ``solver``, ``n_landmarks`` and
+    ``n_episodes``) and train it.
+
+    Returns
+    -------
+    agent : RAUCB or KOVI
+    train_s : float
+        Wall time of ``learn`` in seconds.
+    """
+    from riskrl.agents import KOVI, RAUCB
+
+    if algo == "kovi":
+        agent = KOVI(env, beta=cfg.beta, length_scale=cfg.length_scale, seed=seed)
+    else:
+        agent = RAUCB(env, risk=risk, n_samples=cfg.n_samples, beta=cfg.beta,
+                      length_scale=cfg.length_scale, solver=cfg.solver,
+                      n_landmarks=cfg.n_landmarks, seed=seed)
+    t0 = time.perf_counter()
+    agent.learn(cfg.n_episodes, progress=progress)
+    return agent, time.perf_counter() - t0
 
 
 def check_seeds(seeds: Any, default: Sequence[int], owner: str) -> list[int]:

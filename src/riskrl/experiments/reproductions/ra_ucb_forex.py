@@ -32,7 +32,6 @@ Non-Linear Function Approximation. ICLR 2023, §5.2 and Fig. 3.
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +47,7 @@ from riskrl.experiments.reproductions._ra_ucb_common import (
     risk_label,
     save_figure,
     tail_stats,
+    train_kernel_agent,
 )
 
 __all__ = ["ForexConfig", "FULL", "QUICK", "reproduce", "train_forex_agent",
@@ -123,18 +123,8 @@ def train_forex_agent(algo: str, risk: str, seed: int, cfg: ForexConfig,
     train_s : float
         Wall time of ``learn`` in seconds.
     """
-    from riskrl.agents import KOVI, RAUCB
-
     env = _make_env(cfg, "train")
-    if algo == "kovi":
-        agent = KOVI(env, beta=cfg.beta, length_scale=cfg.length_scale, seed=seed)
-    else:
-        agent = RAUCB(env, risk=risk, n_samples=cfg.n_samples, beta=cfg.beta,
-                      length_scale=cfg.length_scale, solver=cfg.solver,
-                      n_landmarks=cfg.n_landmarks, seed=seed)
-    t0 = time.perf_counter()
-    agent.learn(cfg.n_episodes, progress=progress)
-    return agent, time.perf_counter() - t0
+    return train_kernel_agent(env, algo, risk, seed, cfg, progress)
 
 
 def evaluate_wealth(env: Any, act: Callable[[Any, int], int], n_episodes: int,

@@ -37,7 +37,6 @@ Neural Function Approximations. NeurIPS 2020, arXiv:2011.04622 (KOVI).
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +53,7 @@ from riskrl.experiments.reproductions._ra_ucb_common import (
     risk_label,
     save_figure,
     tail_stats,
+    train_kernel_agent,
 )
 
 __all__ = ["NavigationConfig", "FULL", "QUICK", "reproduce", "train_navigation_agent",
@@ -142,20 +142,10 @@ def train_navigation_agent(algo: str, risk: str, seed: int, cfg: NavigationConfi
     train_s : float
         Wall time of ``learn`` in seconds.
     """
-    from riskrl.agents import KOVI, RAUCB
-
     env = _make_env(cfg)
     if cfg.random_start > 0:
         env = RandomStarts(env, cfg.random_start)
-    if algo == "kovi":
-        agent = KOVI(env, beta=cfg.beta, length_scale=cfg.length_scale, seed=seed)
-    else:
-        agent = RAUCB(env, risk=risk, n_samples=cfg.n_samples, beta=cfg.beta,
-                      length_scale=cfg.length_scale, solver=cfg.solver,
-                      n_landmarks=cfg.n_landmarks, seed=seed)
-    t0 = time.perf_counter()
-    agent.learn(cfg.n_episodes, progress=progress)
-    return agent, time.perf_counter() - t0
+    return train_kernel_agent(env, algo, risk, seed, cfg, progress)
 
 
 def greedy_policy(agent: Any) -> Callable[[int, np.ndarray], np.ndarray]:
