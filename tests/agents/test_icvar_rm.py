@@ -105,3 +105,17 @@ def test_bad_model_and_act():
         with pytest.raises(InvalidParameterError, match="state"):
             agent.act(bad, 0)
     assert agent.act(np.int64(2), 0) == agent.act(2.0, 0)
+
+
+def test_greedy_with_priority_breaks_ties_by_priority_only():
+    from riskrl.agents._base import greedy_with_priority
+
+    q = np.array([[1.0, 3.0, 3.0, 2.0],    # tie between 1 and 2
+                  [5.0, 1.0, 0.0, 4.0],    # clear maximum at 0
+                  [2.0, 2.0, 2.0, 2.0]])   # all tied
+    prio = np.array([0.9, 0.2, 0.7, 0.99])
+    np.testing.assert_array_equal(greedy_with_priority(q, prio), [2, 0, 3])
+    # broadcasting over leading axes: (H, S, A) values with (H, 1, A) priorities
+    Q = np.stack([q, q])
+    P = np.stack([prio, prio[::-1]])[:, None, :]
+    np.testing.assert_array_equal(greedy_with_priority(Q, P), [[2, 0, 3], [1, 0, 0]])

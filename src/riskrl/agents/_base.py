@@ -21,7 +21,7 @@ from riskrl._io import read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
 from riskrl.errors import InvalidParameterError
 
-__all__ = ["BaseAgent", "History"]
+__all__ = ["BaseAgent", "History", "greedy_with_priority"]
 
 
 def _read_saved(path: Path, owner: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -52,6 +52,25 @@ def _read_saved(path: Path, owner: str) -> tuple[dict[str, Any], dict[str, np.nd
             f"{owner}.load: {str(path / 'params.json')!r} is not a saved riskrl agent's "
             "parameters (a JSON object with 'class' and 'params').")
     return meta, state
+
+
+def greedy_with_priority(q: np.ndarray, prio: np.ndarray) -> np.ndarray:
+    """Greedy actions over the last axis of ``q``, ties broken by the highest ``prio``.
+
+    Parameters
+    ----------
+    q : ndarray of shape (..., A)
+        Action values.
+    prio : ndarray broadcastable to ``q``, values in [0, 1)
+        Priorities of the actions (a random draw per episode makes the tie-breaking random
+        while each episode's policy stays a deterministic function of the state).
+
+    Returns
+    -------
+    actions : ndarray of shape ``q.shape[:-1]``
+    """
+    best = q.max(axis=-1, keepdims=True)
+    return np.argmax(np.where(q == best, prio, -1.0), axis=-1)
 
 
 @dataclass

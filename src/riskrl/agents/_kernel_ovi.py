@@ -73,7 +73,7 @@ from gymnasium import spaces
 
 from riskrl._validation import check_observations, check_step
 from riskrl.agents import _kernel_cache
-from riskrl.agents._base import BaseAgent, History
+from riskrl.agents._base import BaseAgent, History, greedy_with_priority
 from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
 from riskrl.agents._kernel_layers import RegretTracker as _RegretTracker
@@ -577,9 +577,7 @@ class KernelOVI(BaseAgent):
     def _check_step(self, step: Any) -> int:
         return check_step(step, self.horizon_, f"{type(self).__name__}.act")
 
-    def _greedy(self, q: np.ndarray, prio: np.ndarray) -> np.ndarray:
-        best = q.max(axis=-1, keepdims=True)
-        return np.argmax(np.where(q == best, prio, -1.0), axis=-1)
+    _greedy = staticmethod(greedy_with_priority)
 
     # --- learning -----------------------------------------------------------------------------
     def learn(self, n_episodes: int, progress: bool = False, callback: Any = None) -> History:

@@ -37,7 +37,7 @@ from riskrl._validation import (
     check_step,
     validate_parameter,
 )
-from riskrl.agents._base import BaseAgent, History
+from riskrl.agents._base import BaseAgent, History, greedy_with_priority
 from riskrl.errors import InvalidParameterError, RiskrlError
 
 __all__ = ["ICVaRRM"]
@@ -136,10 +136,7 @@ class ICVaRRM(BaseAgent):
             V = Q[h].max(axis=1)
         return Q
 
-    @staticmethod
-    def _greedy(q: np.ndarray, prio: np.ndarray) -> np.ndarray:
-        best = q.max(axis=-1, keepdims=True)
-        return np.argmax(np.where(q == best, prio, -1.0), axis=-1)
+    _greedy = staticmethod(greedy_with_priority)
 
     # --- API ------------------------------------------------------------------------------------
     def learn(self, n_episodes: int, progress: bool = False, callback: Any = None) -> History:
