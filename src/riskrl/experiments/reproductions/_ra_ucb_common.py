@@ -33,8 +33,7 @@ from riskrl._validation import Interval, validate_parameter
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["RandomStarts", "tail_stats", "aggregate_runs", "train_kernel_agent",
-           "check_seeds", "risk_label",
-           "new_figure", "save_figure", "TAIL_ALPHA"]
+           "check_seeds", "risk_label", "new_figure", "save_figure", "TAIL_ALPHA"]
 
 #: Tail fraction of the CVaR column of every table (the papers' "lower tail").
 TAIL_ALPHA = 0.1
