@@ -17,11 +17,11 @@ Sections (each runs in its own process, so its peak RSS is its own)::
                    groups of the last step that received no new center: their mu is
                    tracked, so they are not read; counted by the agent,
                    ``cache_bytes_read_``) divided by the machine's streaming bandwidth
-                   measured in the same run (best of a numpy sum and a tiled BLAS product
-                   over 1 GiB, before and after, one thread, as the solver); prints
-                   ``floor_ratio: <wall / floor>``, and the products' own time and in-run
-                   bandwidth beside a numpy sum's, probed every 50 episodes during the run
-                   (the probes' time is taken off the wall time)
+                   measured in the same run (best of a numpy sum, a compiled vectorised sum
+                   and a tiled BLAS product over 1 GiB, before and after, one thread, as the
+                   solver); prints ``floor_ratio: <wall / floor>``, and the products' own
+                   time and in-run bandwidth beside the sums', probed every 50 episodes
+                   during the run (the probes' time is taken off the wall time)
     exact_once_2threads  the same with n_jobs=2 (the cache products split over both cores);
                    its floor uses the best bandwidth of both cores reading together;
                    prints ``floor_ratio_2threads: <wall / floor>``
@@ -79,27 +79,48 @@ def sum_gbs(a: np.ndarray, repeats: int) -> float:
     return a.nbytes / best / 1e9
 
 
+def _compiled_sum():
+    """A compiled vectorised sum (numba, fastmath: AVX accumulators), the fastest read of a
+    buffer measured here (about 11% above numpy's sum); released GIL."""
+    from numba import njit
+
+    @njit(fastmath=True, nogil=True)
+    def read(x):
+        s = 0.0
+        for i in range(x.shape[0]):
+            s += x[i]
+        return s
+
+    read(np.ones(8))
+    return read
+
+
 def bandwidth_gbs(n_bytes: int = 2**30) -> dict[str, float]:
-    """Read bandwidth (GB/s): numpy sum (one thread) and the tiled product the solver uses."""
+    """Read bandwidth (GB/s), best of a few repeats: a numpy sum and a compiled vectorised sum
+    (one thread), the tiled product of the streamed mode, and both sums on two threads
+    reading halves."""
     a = np.ones((n_bytes // 8000) * 1000)
-    out = {"sum": sum_gbs(a, 4)}
+    read = _compiled_sum()
+
+    def best_gbs(fn, repeats: int) -> float:
+        best = np.inf
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t)
+        return a.nbytes / best / 1e9
+
+    out = {"sum": sum_gbs(a, 4), "compiled_sum": best_gbs(lambda: read(a), 4)}
     M = a.reshape(-1, 1000)
     W = np.ones((1000, 5))
-    best = np.inf
     with blas_threads(1):
-        for _ in range(3):
-            t = time.perf_counter()
-            stream_matmul(len(M), lambda s, e: M[s:e], W)
-            best = min(best, time.perf_counter() - t)
-    out["tiled_gemm"] = a.nbytes / best / 1e9
+        out["tiled_gemm"] = best_gbs(lambda: stream_matmul(len(M), lambda s, e: M[s:e], W), 3)
     half = len(a) // 2
-    best = np.inf
+    halves = (slice(0, half), slice(half, None))
     with ThreadPoolExecutor(2) as pool:  # the machine's two cores reading together
-        for _ in range(4):
-            t = time.perf_counter()
-            list(pool.map(lambda sl: a[sl].sum(), (slice(0, half), slice(half, None))))
-            best = min(best, time.perf_counter() - t)
-    out["sum_2threads"] = a.nbytes / best / 1e9
+        out["sum_2threads"] = best_gbs(lambda: list(pool.map(lambda sl: a[sl].sum(), halves)), 4)
+        out["compiled_sum_2threads"] = best_gbs(
+            lambda: list(pool.map(lambda sl: read(a[sl]), halves)), 4)
     return out
 
 
@@ -122,32 +143,43 @@ def evaluate(agent: RAUCB, n: int = 300, seed: int = 12345) -> tuple[float, floa
 def _timed_products() -> list[float]:
     """Wrap the cache products to add up their seconds and bytes ([seconds, bytes], summed
     over threads): the in-run bandwidth of the streaming part, which the floor's best-case
-    bandwidth is compared with."""
-    from riskrl.agents import _kernel_cache
+    bandwidth is compared with. Both entry points are wrapped: the products themselves and
+    the compiled one-action pass (product plus its column work, which is in L2)."""
+    from riskrl.agents import _kernel_cache, _kernel_ovi
 
     acc = [0.0, 0.0]
-    inner = _kernel_cache.rows_product
+    inner = _kernel_cache.block_rows_product
+    inner_fold = _kernel_ovi.fold_action_values
 
-    def timed(W, B, out=None):
+    def timed(W, block, n, start, stop, out, compiled=True):
         t = time.perf_counter()
-        r = inner(W, B, out)
+        r = inner(W, block, n, start, stop, out, compiled)
         acc[0] += time.perf_counter() - t  # (one float add per product: no lock needed
-        acc[1] += 8.0 * B.shape[0] * B.shape[1]  # for a diagnostic figure)
+        acc[1] += 8.0 * n * (stop - start)  # for a diagnostic figure)
         return r
 
-    _kernel_cache.rows_product = timed
+    def timed_fold(W, block, n, start, stop, *args):
+        t = time.perf_counter()
+        inner_fold(W, block, n, start, stop, *args)
+        acc[0] += time.perf_counter() - t
+        acc[1] += 8.0 * n * (stop - start)
+
+    _kernel_cache.block_rows_product = timed
+    _kernel_ovi.fold_action_values = timed_fold
     return acc
 
 
 def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
     """Train on the benchmark problem; with ``probe_every`` the machine's one-thread read
-    bandwidth is also measured during the run (a numpy sum over 256 MiB, best of two, after
-    every ``probe_every`` episodes; its time is taken off the wall and CPU times)."""
+    bandwidth is also measured during the run (a numpy sum and a compiled sum over 256 MiB,
+    best of two each, after every ``probe_every`` episodes; their time is taken off the wall
+    and CPU times)."""
     agent = RAUCB(SyntheticMDP(), risk=RISK, **{**AGENT, **kw})
     streamed = []
     products = _timed_products()
     probe = np.ones(2**25) if probe_every else None  # (touched before the clock starts)
-    probes, probe_time = [], [0.0, 0.0]
+    read = _compiled_sum() if probe_every else None
+    probes, read_probes, probe_time = [], [], [0.0, 0.0]
 
     def count(ag: RAUCB, t: int) -> None:  # bytes of the whole caches at this backward pass
         L = ag._layers
@@ -155,6 +187,12 @@ def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
         if probe is not None and t % probe_every == probe_every - 1:
             w0, c0 = time.perf_counter(), time.process_time()
             probes.append(sum_gbs(probe, 2))
+            best = np.inf
+            for _ in range(2):
+                t0 = time.perf_counter()
+                read(probe)
+                best = min(best, time.perf_counter() - t0)
+            read_probes.append(probe.nbytes / best / 1e9)
             probe_time[0] += time.perf_counter() - w0
             probe_time[1] += time.process_time() - c0
 
@@ -180,6 +218,9 @@ def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
         # one-thread numpy sums during the run (machine noise), if probed
         "inrun_sum_gbs": probes,
         "inrun_sum_gbs_median": float(np.median(probes)) if probes else None,
+        # the same with the compiled vectorised sum
+        "inrun_read_gbs": read_probes,
+        "inrun_read_gbs_median": float(np.median(read_probes)) if read_probes else None,
         "train_return_last_half": float(ret[T // 2:].mean()),
         "train_return_last_half_se": float(ret[T // 2:].std(ddof=1) / np.sqrt(T - T // 2)),
         "cache_gb": agent.cache_bytes_ / 1e9,
@@ -210,7 +251,9 @@ def run_exact_once(T: int = 1000, n_jobs: int = 1) -> dict:
     bw1 = bandwidth_gbs()
     # The floor uses the best bandwidth the solver's threads could reach: one thread's for
     # n_jobs=1, both cores' for n_jobs=2.
-    keys = ("sum", "tiled_gemm") if n_jobs == 1 else ("sum", "tiled_gemm", "sum_2threads")
+    keys = ("sum", "compiled_sum", "tiled_gemm")
+    if n_jobs > 1:
+        keys += ("sum_2threads", "compiled_sum_2threads")
     bw = max(max(bw0[k], bw1[k]) for k in keys)
     floor = res["bytes_streamed"] / (bw * 1e9)
     ev = evaluate(agent)
@@ -286,8 +329,8 @@ def main() -> None:
             if section == "exact_once":
                 print(f"exact_once_wall_s: {res['wall_s']:.1f} (system time {res['sys_s']:.1f};"
                       f" products {res['products_s']:.1f} s at {res['products_gbs']:.1f} GB/s;"
-                      f" numpy sum during the run {res['inrun_sum_gbs_median']:.1f} GB/s,"
-                      f" median)")
+                      f" during the run, medians: numpy sum {res['inrun_sum_gbs_median']:.1f},"
+                      f" compiled sum {res['inrun_read_gbs_median']:.1f} GB/s)")
                 print(f"floor_s: {res['floor_s']:.1f} (reading every cache whole:"
                       f" {res['floor_whole_caches_s']:.1f})")
                 print(f"floor_ratio: {res['floor_ratio']:.2f}")

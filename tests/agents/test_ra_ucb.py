@@ -137,6 +137,48 @@ def test_threads_give_the_same_numbers(resample, n_jobs, monkeypatch):
         np.testing.assert_array_equal(again.q_values(PROBES, h), two.q_values(PROBES, h))
 
 
+def test_compiled_cache_pass_equals_the_blas_path(monkeypatch):
+    """The compiled loops of the cache pass (the products and the fused per-action pass of
+    the delta kernel) against OpenBLAS's products and the numpy passes, on every block: the
+    same actions and Q to 1e-12; with the compiled loops, the same numbers bit for bit
+    whatever the number of threads."""
+    from riskrl.agents import _kernel_cache, _row_products
+
+    monkeypatch.setattr(_kernel_cache, "SPLIT_MIN_STATES", 64)  # split even tiny caches
+    kw = dict(risk=CVaR(0.2), n_samples=30, beta=0.7, length_scale=0.25, seed=5)
+    runs = {}
+    for compiled, n_jobs in [(False, None), (True, None), (True, 2)]:
+        monkeypatch.setattr(_row_products, "COMPILED_MIN_ENTRIES", 0 if compiled else 1 << 62)
+        agent = RAUCB(SyntheticMDP(horizon=4), n_jobs=n_jobs, **kw)
+        runs[compiled, n_jobs] = (agent, agent.learn(50))
+    (blas, hb), (comp, hc), (comp2, hc2) = runs.values()
+    np.testing.assert_array_equal(hb.extra["actions"], hc.extra["actions"])
+    np.testing.assert_array_equal(hc.extra["actions"], hc2.extra["actions"])
+    for h in range(4):
+        np.testing.assert_allclose(comp.q_values(PROBES, h), blas.q_values(PROBES, h),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(comp2.q_values(PROBES, h), comp.q_values(PROBES, h))
+    # (the compiled run did take the other path: its rounding differs somewhere)
+    assert any(not np.array_equal(comp.q_values(PROBES, h), blas.q_values(PROBES, h))
+               for h in range(4))
+
+
+def test_short_runs_do_not_import_numba():
+    """Below COMPILED_MIN_ENTRIES per block the solver keeps OpenBLAS: no numba start-up."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = str(Path(__file__).parent)
+    code = (f"import sys; sys.path.insert(0, {here!r}); from _synthetic import SyntheticMDP; "
+            "from riskrl.agents import RAUCB; "
+            "RAUCB(SyntheticMDP(horizon=3), n_samples=20, seed=0).learn(30); "
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["False"]
+
+
 @pytest.mark.parametrize("action_kernel, n_jobs", [("delta", None), ("delta", 2), ("dense", None)])
 def test_last_step_mu_is_tracked_exactly(action_kernel, n_jobs, monkeypatch):
     """The last step's targets never change (resample="once"), so its mu at the kept next

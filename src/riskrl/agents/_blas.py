@@ -24,6 +24,9 @@ Three operations are offered:
   sum of the same bytes. numpy's ``W @ B`` for k = 2 (OpenBLAS's small-M dgemm, which packs
   B first) reaches 7-9 GB/s. The single call for k = 1 also needs no GIL between panels,
   which matters when several threads stream at once.
+  The kernel cache's one- and two-row products use the compiled loops of
+  :mod:`riskrl.agents._row_products` instead (16.8-17.2 GB/s on the same blocks); this
+  function serves three rows or more (a dense action kernel).
 """
 
 from __future__ import annotations

@@ -10,12 +10,14 @@ reads the block once, front to back::
     c(x')     = v . block_g[:, x']               (the rank-one variance update of a new center)
 
 and both rows of the group that received a new center come from the same single pass
-(``dgemm`` accumulated over panels of eight block rows; one ``dgemv`` for a block with a
-single row, :func:`riskrl.agents._blas.rows_product`). Measured here (OpenBLAS 0.3.31, one
-thread, inside the solver) that streams a block at 11.5-13 GB/s for two rows and 12.5-14.8
-GB/s for one, against 14-16.8 GB/s for a numpy sum.
-numpy's ``W @ block`` for two rows (a small-M dgemm that packs the block) reaches 7-9 GB/s,
-and a (next states x centers) layout with the coefficients as right-hand columns 8-10 GB/s.
+(compiled loops over four block rows at a time,
+:func:`riskrl.agents._row_products.block_rows_product`). Measured here (one thread, blocks of
+250 x 50,000) that streams a block at 17.2 GB/s for one row and 16.8 GB/s for two, against
+16.6 GB/s for a numpy sum and 18.6 GB/s for a compiled vectorised sum of the same buffers;
+OpenBLAS (``dgemv``, and ``dgemm`` accumulated over panels of eight rows, the products used
+before) reached 12.5-14.8 and 11.5-13 GB/s, numpy's ``W @ block`` for two rows (a small-M
+dgemm that packs the block) 7-9 GB/s, and a (next states x centers) layout with the
+coefficients as right-hand columns 8-10 GB/s.
 
 A new center appends one row (its kernel to the R kept next states), new next states append
 columns (their kernel to the group's centers). Capacities are reserved generously (up to about
@@ -29,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ._blas import rows_product
+from ._row_products import block_rows_product, use_compiled
 
 __all__ = ["KernelCache", "SPLIT_MIN_STATES"]
 
@@ -115,12 +117,14 @@ class KernelCache:
                  ) -> np.ndarray:
         """``W @ block_g[:, start:stop]`` for W of shape (k, n_g), into ``out`` (k, stop - start).
 
-        One pass over those columns for all k rows (:func:`riskrl.agents._blas.rows_product`:
-        one ``dgemv`` for k = 1, ``dgemm`` accumulated over panels of a few block rows for
-        k >= 2), GIL released. Threads take disjoint column ranges; the BLAS kernels may round
-        a column near a range's ends differently (about 1e-16 relative), so results agree with
-        one thread's to rounding, and bit for bit for a given ``n_jobs``.
+        One pass over those columns for all k rows
+        (:func:`riskrl.agents._row_products.block_rows_product`: compiled loops for k = 1, 2
+        on large blocks, OpenBLAS otherwise; the GIL released). Threads take disjoint column
+        ranges of the same path; the compiled loops sum every column in one fixed order (the
+        same numbers whatever the ranges), the BLAS kernels may round a column near a range's
+        ends differently (about 1e-16 relative).
         """
-        block = self.blocks[g][: self.n[g], start:stop]
-        W = np.ascontiguousarray(W, dtype=np.float64).reshape(-1, self.n[g])
-        return rows_product(W, block, out)
+        n = self.n[g]
+        W = np.ascontiguousarray(W, dtype=np.float64).reshape(-1, n)
+        return block_rows_product(W, self.blocks[g], n, start, stop, out,
+                                  compiled=use_compiled(n, self.R))

@@ -19,8 +19,8 @@ episode only appends one row (the new center) and m columns (its next states) pe
 does change every episode are the coefficients (the targets move with V_{h+1}), so the exact
 method must read the whole cache once per episode: per block one streamed product
 ``alpha_g @ block_g`` gives mu of the block's actions and, for the block that received the
-new data point, a second row computed in the same pass (a dgemm accumulated over panels of a
-few block rows, :func:`riskrl.agents._blas.rows_product`) gives the rank-one change of the
+new data point, a second row computed in the same pass (compiled loops over four block rows
+at a time, :func:`riskrl.agents._row_products.block_rows_product`) gives the rank-one change of the
 posterior variance at every cached next state (the variance is tracked, never recomputed: see
 :mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
 for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
@@ -30,13 +30,14 @@ targets rho(r) never change, so its coefficients change only by each new center'
 term, and its mu at the kept next states of step H - 2 is tracked with the same products
 that update the variances; the groups without a new center are not read (about 1/12 less
 traffic at H = 10 with four balanced groups). Each group's optimistic values are folded
-into V_{h+1} straight after its product, while the rows are in cache; the exploration bonus
-beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
+into V_{h+1} straight after its product, while the rows are in cache (for the delta action
+kernel in the same compiled call, :func:`riskrl.agents._row_products.fold_action_values`);
+the exploration bonus beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
 changed (the new columns, and the actions of the group that received the new center: one
 action in four for the delta kernel), so the other actions cost one addition and one maximum
 per kept next state. Everything at a kept next state is column-wise, so with ``n_jobs = k``
 every block's columns are split in k ranges, one per thread (the calling thread takes one;
-the BLAS calls release the GIL): one hand-off per step.
+the products release the GIL): one hand-off per step.
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
@@ -87,6 +88,7 @@ from riskrl.agents._kernels import (
     stream_matmul,
     work_array,
 )
+from riskrl.agents._row_products import fold_action_values, use_compiled
 from riskrl.errors import InvalidParameterError
 
 __all__ = ["KernelOVI"]
@@ -450,6 +452,19 @@ class KernelOVI(BaseAgent):
         mid = min(max(layer.R_old, start), stop)  # columns [start, mid) were kept before
         first = True
         for acts, g, W, targets, gains in plan:
+            if (gains is None and W is not None and self._delta and len(W) <= 2
+                    and use_compiled(layer.cache.n[g], layer.cache.R)):
+                # a large block of one action: product, variance update, bonus and maximum
+                # in one compiled pass (the same operations as the general path below)
+                a = int(acts[0])
+                fold_action_values(
+                    W, layer.cache.blocks[g], layer.cache.n[g], start, stop,
+                    targets[0][1] if targets else 0.0, mid - start,
+                    0 if targets else mid - start, layer.s2[a, start:stop],
+                    layer.bonus[a, start:stop], self.beta, self.lam_, V, first,
+                    work_array(scratch, "products", (len(W), n)))
+                first = False
+                continue
             mu = None
             if gains is not None:
                 mu = self._tracked_mu(layer, g, acts, W, targets, gains, start, mid, stop,
