@@ -10,8 +10,8 @@ reads the block once, front to back::
     c(x')     = v . block_g[:, x']               (the rank-one variance update of a new center)
 
 and both rows of the group that received a new center come from the same single pass
-(compiled loops over four block rows at a time,
-:func:`riskrl.agents._row_products.block_rows_product`). Measured here (one thread, blocks of
+(compiled loops over four block rows at a time for blocks of at least 2^21 entries, OpenBLAS
+below: :func:`riskrl.agents._row_products.block_rows_product`). Measured here (one thread, blocks of
 250 x 50,000) that streams a block at 17.2 GB/s for one row and 16.8 GB/s for two, against
 16.6 GB/s for a numpy sum and 18.6 GB/s for a compiled vectorised sum of the same buffers;
 OpenBLAS (``dgemv``, and ``dgemm`` accumulated over panels of eight rows, the products used
