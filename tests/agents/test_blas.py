@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
 from scipy.linalg.blas import dtrmm
 
 from riskrl.agents import _blas
+
+try:
+    from ._gil import assert_releases_the_gil
+except ImportError:  # tests/agents is not a package
+    from _gil import assert_releases_the_gil
 
 
 def _case(N, n, seed=0):
@@ -51,13 +53,7 @@ def _rows_product_args():
 def test_releases_the_gil(make):
     """A Python loop on the main thread keeps running while the product runs on another."""
     fn, args = make()
-    th = threading.Thread(target=fn, args=args)
-    count = 0
-    th.start()
-    t0 = time.perf_counter()
-    while th.is_alive():
-        count += 1
-    assert time.perf_counter() - t0 > 0.01 and count > 1000
+    assert_releases_the_gil(fn, args, min_seconds=0.01)
 
 
 # --- rows_product: W @ B in one pass over B (accumulated dgemm over panels of rows) ---------

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
 
 from riskrl.agents import _row_products
 from riskrl.agents._row_products import block_rows_product
+
+try:
+    from ._gil import assert_releases_the_gil
+except ImportError:  # tests/agents is not a package
+    from _gil import assert_releases_the_gil
 
 
 def _block(n, cols, seed, spare=(3, 11)):
@@ -84,13 +86,7 @@ def test_releases_the_gil():
     W = np.ones((2, 2000))
     out = np.empty((2, 20000))
     block_rows_product(W, block, 2000, 0, 10, out[:, :10])  # (compiled before timing)
-    th = threading.Thread(target=block_rows_product, args=(W, block, 2000, 0, 20000, out))
-    count = 0
-    th.start()
-    t0 = time.perf_counter()
-    while th.is_alive():
-        count += 1
-    assert time.perf_counter() - t0 > 0.005 and count > 1000
+    assert_releases_the_gil(block_rows_product, (W, block, 2000, 0, 20000, out))
 
 
 def test_numba_is_imported_only_at_the_first_product():

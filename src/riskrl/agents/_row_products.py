@@ -128,6 +128,13 @@ def _compiled() -> tuple[Any, Any, Any]:
     return one_row, two_rows, fold
 
 
+def _check_block(block: np.ndarray, n: int, start: int, stop: int) -> None:
+    if not (block.flags.c_contiguous and block.dtype == np.float64 and block.ndim == 2
+            and n <= block.shape[0] and 0 <= start <= stop <= block.shape[1]):
+        raise ValueError("block must be a C-contiguous float64 matrix holding rows [0, n) and "
+                         f"columns [{start}, {stop}); got shape {block.shape}")
+
+
 def block_rows_product(W: np.ndarray, block: np.ndarray, n: int, start: int, stop: int,
                        out: np.ndarray, compiled: bool = True) -> np.ndarray:
     """``out = W @ block[:n, start:stop]``, reading those entries of the block once.
@@ -153,10 +160,7 @@ def block_rows_product(W: np.ndarray, block: np.ndarray, n: int, start: int, sto
     if W.shape[1] != n or out.shape != (k, stop - start):
         raise ValueError(f"W {W.shape}, out {out.shape} do not match n={n} and columns "
                          f"[{start}, {stop})")
-    if not (block.flags.c_contiguous and block.dtype == np.float64 and block.ndim == 2
-            and n <= block.shape[0] and 0 <= start <= stop <= block.shape[1]):
-        raise ValueError("block must be a C-contiguous float64 matrix holding rows [0, n) and "
-                         f"columns [{start}, {stop}); got shape {block.shape}")
+    _check_block(block, n, start, stop)
     if k > 2 or not compiled:
         return rows_product(W, block[:n, start:stop], out)
     one_row, two_rows, _ = _compiled()
@@ -192,10 +196,7 @@ def fold_action_values(W: np.ndarray, block: np.ndarray, n: int, start: int, sto
     if k not in (1, 2) or W.shape[1] != n or out.shape[0] < k or out.shape[1] != m:
         raise ValueError(f"W {W.shape} and out {out.shape} do not match n={n} and columns "
                          f"[{start}, {stop}) (one or two rows)")
-    if not (block.flags.c_contiguous and block.dtype == np.float64 and block.ndim == 2
-            and n <= block.shape[0] and 0 <= start <= stop <= block.shape[1]):
-        raise ValueError("block must be a C-contiguous float64 matrix holding rows [0, n) and "
-                         f"columns [{start}, {stop}); got shape {block.shape}")
+    _check_block(block, n, start, stop)
     if not (s2.shape == bonus.shape == V.shape == (m,)):
         raise ValueError(f"s2, bonus and V must have shape ({m},)")
     fold = _compiled()[2]
