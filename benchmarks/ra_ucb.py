@@ -69,14 +69,19 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def sum_gbs(a: np.ndarray, repeats: int) -> float:
-    """One-thread read bandwidth (GB/s) of a numpy sum over ``a``, best of ``repeats``."""
+def best_gbs(fn, n_bytes: int, repeats: int) -> float:
+    """Read bandwidth (GB/s) of ``fn()`` reading ``n_bytes``, best of ``repeats``."""
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        a.sum()
+        fn()
         best = min(best, time.perf_counter() - t)
-    return a.nbytes / best / 1e9
+    return n_bytes / best / 1e9
+
+
+def sum_gbs(a: np.ndarray, repeats: int) -> float:
+    """One-thread read bandwidth (GB/s) of a numpy sum over ``a``, best of ``repeats``."""
+    return best_gbs(a.sum, a.nbytes, repeats)
 
 
 def _compiled_sum():
@@ -100,27 +105,20 @@ def bandwidth_gbs(n_bytes: int = 2**30) -> dict[str, float]:
     (one thread), the tiled product of the streamed mode, and both sums on two threads
     reading halves."""
     a = np.ones((n_bytes // 8000) * 1000)
-    read = _compiled_sum()
-
-    def best_gbs(fn, repeats: int) -> float:
-        best = np.inf
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn()
-            best = min(best, time.perf_counter() - t)
-        return a.nbytes / best / 1e9
-
-    out = {"sum": sum_gbs(a, 4), "compiled_sum": best_gbs(lambda: read(a), 4)}
+    read, nb = _compiled_sum(), a.nbytes
+    out = {"sum": sum_gbs(a, 4), "compiled_sum": best_gbs(lambda: read(a), nb, 4)}
     M = a.reshape(-1, 1000)
     W = np.ones((1000, 5))
     with blas_threads(1):
-        out["tiled_gemm"] = best_gbs(lambda: stream_matmul(len(M), lambda s, e: M[s:e], W), 3)
+        out["tiled_gemm"] = best_gbs(lambda: stream_matmul(len(M), lambda s, e: M[s:e], W),
+                                     nb, 3)
     half = len(a) // 2
     halves = (slice(0, half), slice(half, None))
     with ThreadPoolExecutor(2) as pool:  # the machine's two cores reading together
-        out["sum_2threads"] = best_gbs(lambda: list(pool.map(lambda sl: a[sl].sum(), halves)), 4)
+        out["sum_2threads"] = best_gbs(lambda: list(pool.map(lambda sl: a[sl].sum(), halves)),
+                                       nb, 4)
         out["compiled_sum_2threads"] = best_gbs(
-            lambda: list(pool.map(lambda sl: read(a[sl]), halves)), 4)
+            lambda: list(pool.map(lambda sl: read(a[sl]), halves)), nb, 4)
     return out
 
 
@@ -187,12 +185,7 @@ def _train(T: int, probe_every: int = 0, **kw) -> tuple[RAUCB, dict]:
         if probe is not None and t % probe_every == probe_every - 1:
             w0, c0 = time.perf_counter(), time.process_time()
             probes.append(sum_gbs(probe, 2))
-            best = np.inf
-            for _ in range(2):
-                t0 = time.perf_counter()
-                read(probe)
-                best = min(best, time.perf_counter() - t0)
-            read_probes.append(probe.nbytes / best / 1e9)
+            read_probes.append(best_gbs(lambda: read(probe), probe.nbytes, 2))
             probe_time[0] += time.perf_counter() - w0
             probe_time[1] += time.process_time() - c0
 

@@ -9,15 +9,15 @@ reads the block once, front to back::
     mu_a(x')  = alpha_g . block_g[:, x']         (every group, every episode)
     c(x')     = v . block_g[:, x']               (the rank-one variance update of a new center)
 
-and both rows of the group that received a new center come from the same single pass
-(compiled loops over four block rows at a time for blocks of at least 2^21 entries, OpenBLAS
-below: :func:`riskrl.agents._row_products.block_rows_product`). Measured here (one thread, blocks of
-250 x 50,000) that streams a block at 17.2 GB/s for one row and 16.8 GB/s for two, against
-16.6 GB/s for a numpy sum and 18.6 GB/s for a compiled vectorised sum of the same buffers;
-OpenBLAS (``dgemv``, and ``dgemm`` accumulated over panels of eight rows, the products used
-before) reached 12.5-14.8 and 11.5-13 GB/s, numpy's ``W @ block`` for two rows (a small-M
-dgemm that packs the block) 7-9 GB/s, and a (next states x centers) layout with the
-coefficients as right-hand columns 8-10 GB/s.
+and both rows of the group that received a new center come from the same single pass (compiled
+loops over four block rows at a time for blocks of at least 2^21 entries, OpenBLAS below:
+:func:`riskrl.agents._row_products.block_rows_product`). Measured here (one thread, blocks of
+250 x 50,000) that streams a block at 17.2 GB/s for one row and 16.8 GB/s for two, against 16.6
+GB/s for a numpy sum and 18.6 GB/s for a compiled vectorised sum of the same buffers; OpenBLAS
+(``dgemv``, and ``dgemm`` accumulated over panels of eight rows, the products used before)
+reached 12.5-14.8 and 11.5-13 GB/s, numpy's ``W @ block`` for two rows (a small-M dgemm that
+packs the block) 7-9 GB/s, and a (next states x centers) layout with the coefficients as
+right-hand columns 8-10 GB/s.
 
 A new center appends one row (its kernel to the R kept next states), new next states append
 columns (their kernel to the group's centers). Capacities are reserved generously (up to about

@@ -11,33 +11,33 @@ then it acts greedily forward. ``lo_h, hi_h`` bound the return of the H - h rema
 ``(H-h) r_min`` and ``(H-h) r_max`` whenever ``r_min <= 0 <= r_max``; the min/max keep the bounds
 valid for episodes that terminate early with positive rewards).
 
-How it is fast and still exact (``resample="once"``): the m next states of every pair are
-drawn once and kept, so the kernel between the simulated next states of step h and the
-regression centers of step h + 1 never changes; it is cached, one block per action group of
-step h + 1 stored centers x next states (:mod:`riskrl.agents._kernel_cache`), and each
-episode only appends one row (the new center) and m columns (its next states) per step. What
-does change every episode are the coefficients (the targets move with V_{h+1}), so the exact
-method must read the whole cache once per episode: per block one streamed product
-``alpha_g @ block_g`` gives mu of the block's actions and, for the block that received the
-new data point, a second row computed in the same pass (compiled loops over four block rows
-at a time, :func:`riskrl.agents._row_products.block_rows_product`) gives the rank-one change of the
+How it is fast and still exact (``resample="once"``): the m next states of every pair are drawn
+once and kept, so the kernel between the simulated next states of step h and the regression
+centers of step h + 1 never changes; it is cached, one block per action group of step h + 1
+stored centers x next states (:mod:`riskrl.agents._kernel_cache`), and each episode only
+appends one row (the new center) and m columns (its next states) per step. What does change
+every episode are the coefficients (the targets move with V_{h+1}), so the exact method must
+read the whole cache once per episode: per block one streamed product ``alpha_g @ block_g``
+gives mu of the block's actions and, for the block that received the new data point, a second
+row computed in the same pass (compiled loops over four block rows at a time,
+:func:`riskrl.agents._row_products.block_rows_product`) gives the rank-one change of the
 posterior variance at every cached next state (the variance is tracked, never recomputed: see
-:mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action
-for the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
+:mod:`riskrl.agents._kernel_ridge`). The Gram matrix of a step is block-diagonal per action for
+the delta action kernel, each block a Cholesky factor (and its inverse) grown by bordering
 (O(n^2) per new point). Per episode that is O(H t m n) memory traffic with t m cached next
 states and n centers, plus O(H t^2 / A) for the solves. The last step is the exception: its
 targets rho(r) never change, so its coefficients change only by each new center's rank-one
-term, and its mu at the kept next states of step H - 2 is tracked with the same products
-that update the variances; the groups without a new center are not read (about 1/12 less
-traffic at H = 10 with four balanced groups). Each group's optimistic values are folded
-into V_{h+1} straight after its product, while the rows are in cache (for the delta action
-kernel in the same compiled call, :func:`riskrl.agents._row_products.fold_action_values`);
-the exploration bonus beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
-changed (the new columns, and the actions of the group that received the new center: one
-action in four for the delta kernel), so the other actions cost one addition and one maximum
-per kept next state. Everything at a kept next state is column-wise, so with ``n_jobs = k``
-every block's columns are split in k ranges, one per thread (the calling thread takes one;
-the products release the GIL): one hand-off per step.
+term, and its mu at the kept next states of step H - 2 is tracked with the same products that
+update the variances; the groups without a new center are not read (about 1/12 less traffic at
+H = 10 with four balanced groups). Each group's optimistic values are folded into V_{h+1}
+straight after its product, while the rows are in cache (for the delta action kernel in the
+same compiled call, :func:`riskrl.agents._row_products.fold_action_values`); the exploration
+bonus beta sqrt(s2 / lam) is kept beside the tracked variances and recomputed only where they
+changed (the new columns, and the actions of the group that received the new center: one action
+in four for the delta kernel), so the other actions cost one addition and one maximum per kept
+next state. Everything at a kept next state is column-wise, so with ``n_jobs = k`` every
+block's columns are split in k ranges, one per thread (the calling thread takes one; the
+products release the GIL): one hand-off per step.
 
 ``resample="every_episode"`` redraws all next states every episode, as the paper's pseudocode;
 nothing can be cached: per action block, tiles of 2048 fresh next states x the block's centers
