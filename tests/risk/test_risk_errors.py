@@ -106,6 +106,36 @@ def test_weights_within_tolerance_are_renormalised():
     assert CVaR(0.5)(np.array([1.0, 2.0, -100.0]), tiny_negative) == pytest.approx(1.0, abs=1e-12)
 
 
+def test_float32_weights_sum_to_one_within_their_precision():
+    """A float32 softmax sums to 1 only to float32 precision (the check used to reject every
+    float32 weight vector: its tolerance was 1e-9, below float32's rounding)."""
+    assert CVaR(0.1)(np.arange(10.0), np.full(10, 0.1, np.float32)) == 0.0
+    x = np.random.default_rng(0).normal(size=10_000).astype(np.float32)
+    w = np.exp(x) / np.exp(x).sum()
+    assert w.dtype == np.float32 and abs(float(w.astype(np.float64).sum()) - 1) > 1e-9
+    v = np.random.default_rng(1).normal(size=10_000)
+    w64 = w.astype(np.float64) / w.astype(np.float64).sum()
+    assert CVaR(0.2)(v, w) == pytest.approx(CVaR(0.2)(v, w64), rel=1e-14)
+    with pytest.raises(InvalidParameterError, match=r"must sum to 1 .* Got a sum of 1\.1"):
+        CVaR(0.1)([1.0, 2.0], np.array([0.5, 0.6], np.float32))
+    with pytest.raises(InvalidParameterError, match=r"must sum to 1 .*\(within 1e-09\)"):
+        CVaR(0.1)([1.0, 2.0], np.array([0.5, 0.5 + 1e-8]))  # float64 keeps its 1e-9
+
+
+@pytest.mark.parametrize(("values", "weights", "name"), [
+    ([[1.0, 2.0], [3.0]], None, "values"),
+    ([1.0, 2.0], [[0.5], [0.25, 0.25]], "weights"),
+])
+def test_ragged_input_names_the_parameter(values, weights, name):
+    with pytest.raises(InvalidParameterError, match=rf"The '{name}' passed to .* rectangular array"):
+        CVaR(0.1)(values, weights)
+
+
+def test_int_beyond_float_range_names_the_parameter():
+    with pytest.raises(InvalidParameterTypeError, match=r"The 'values' .* array of real numbers"):
+        CVaR(0.1)([10**400, 1])
+
+
 @pytest.mark.parametrize(
     ("spec", "error", "match"),
     [
@@ -136,3 +166,13 @@ def test_envelope_of_a_non_coherent_measure(rho):
 def test_custom_distortion_has_no_string_form():
     with pytest.raises(InvalidParameterTypeError, match="custom distortion and has no string form"):
         Distortion(np.sqrt).spec_string()
+
+
+def test_mildly_convex_distortion_is_not_coherent():
+    """g'' = 8e-4 > 0: convex, so super-additivity fails (the check read second differences
+    up to 1e-9 on its 1e-3 grid as concave, i.e. curvatures up to 1e-3)."""
+    convex = Distortion(lambda u: u - 4e-4 * u * (1 - u))
+    assert not convex.is_coherent
+    assert convex(np.array([0.0, 1.0])) > 0.5  # above the mean: not risk averse
+    assert Distortion(lambda u: u + 4e-4 * u * (1 - u)).is_coherent  # concave
+    assert Distortion(lambda u: u).is_coherent and WangTransform(1e-6).is_coherent

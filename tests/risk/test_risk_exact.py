@@ -77,6 +77,61 @@ def test_evar_degenerate_case_returns_the_min():
     assert EVaR(0.5 + 1e-9)(v) < 1e-6
 
 
+def test_evar_degenerate_when_p_min_rounds_one_ulp_below_alpha():
+    """P(Z = min Z) = alpha exactly, but count * (1 / n) or renormalised weights put it one
+    ulp below alpha: EVaR is still min Z (it was NaN), with the envelope on the minima."""
+    for n, c in ((70, 7), (110, 11), (140, 14)):  # 7 * (1 / 70) < 0.1
+        v = np.r_[np.zeros(c), np.ones(n - c)]
+        assert EVaR(c / n)(v) == 0.0
+        np.testing.assert_allclose(EVaR(c / n).envelope(v), np.r_[np.full(c, 1 / c), np.zeros(n - c)])
+    v = np.r_[0.0, 0.0, np.arange(1, 19.0)]
+    w = np.full(20, 1 / 20)  # sums to 1 + 2e-16: renormalised
+    assert EVaR(0.1)(v, w) == 0.0
+    np.testing.assert_allclose(EVaR(0.1).envelope(v, w)[:3], [0.5, 0.5, 0.0])
+    assert EVaR(0.05000000000000001)([0.0, 1.0], [0.05, 0.95]) == 0.0
+    n_bad = 0  # every tie count c of n <= 60 atoms, alpha = c / n
+    for n in range(2, 61):
+        for c in range(1, n):
+            n_bad += EVaR(c / n)(np.r_[np.zeros(c), np.arange(1.0, n - c + 1)]) != 0.0
+    assert n_bad == 0
+
+
+def test_evar_of_subnormal_magnitude_values():
+    """EVaR(c Z) = c EVaR(Z): values of order 1e-310 (1 / sigma overflows) are rescaled."""
+    x = np.random.default_rng(3).normal(size=5)
+    ref = EVaR(0.3)(x)
+    assert EVaR(0.3)(1e-310 * x) / 1e-310 == pytest.approx(ref, rel=1e-12)
+    np.testing.assert_allclose(EVaR(0.3).envelope(1e-310 * x), EVaR(0.3).envelope(x), rtol=1e-12)
+    rows = np.stack([1e-310 * x, x, 1e-300 * x])  # one block, rows of every magnitude
+    np.testing.assert_allclose(EVaR(0.3)(rows) / [1e-310, 1.0, 1e-300], ref, rtol=1e-12)
+    w = np.r_[0.0, np.full(4, 0.25)]  # a zero-weight atom of large value is ignored
+    got = EVaR(0.3)(np.r_[1e300, 1e-310 * x[1:]], w) / 1e-310
+    assert got == pytest.approx(EVaR(0.3)(x[1:]), rel=1e-12)
+
+
+def test_entropic_risk_small_theta_keeps_every_digit():
+    """rho -> E Z as theta -> 0, never above it (log(E e^t) used to cancel: 3e-5 off at
+    theta = 1e-12, above the mean at 1e-14)."""
+    v = np.random.default_rng(0).normal(size=1000)
+    mean = v.mean()
+    var = v.var()
+    for theta in (1e-14, 1e-12, 1e-9, 1e-6):
+        rho = EntropicRisk(theta)(v)
+        assert rho <= mean
+        # rho = mean - theta var / 2 + O(theta^2)
+        assert rho == pytest.approx(mean - theta * var / 2, abs=1e-15 + theta**2 * 10)
+    # large theta with a tiny minimal weight: -log(p_min) / theta (no loss of p_min)
+    assert EntropicRisk(1e3)([0.0, 1.0], [1e-20, 1 - 1e-20]) == pytest.approx(
+        -math.log(1e-20 + (1 - 1e-20) * math.exp(-1e3)) / 1e3, rel=1e-12)
+
+
+def test_means_of_atoms_near_float_max():
+    v = np.array([1e308, 1.5e308])  # finite, but their sum overflows
+    assert Expectation()(v) == 1.25e308 == Expectation()(v, [0.5, 0.5])
+    assert MeanSemideviation(1.0, 2.0)(v) == pytest.approx(MeanSemideviation(1.0, 2.0)(v, [0.5, 0.5]))
+    assert np.isfinite(MeanSemideviation(1.0, 2.0)(v))
+
+
 def test_no_overflow_at_magnitude_1e6():
     rng = np.random.default_rng(0)
     v = rng.normal(size=(50, 30)) * 1e6

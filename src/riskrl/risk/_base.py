@@ -19,7 +19,8 @@ from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 __all__ = ["RiskMeasure", "WEIGHT_TOL"]
 
 WEIGHT_TOL = 1e-9
-"""Weights must sum to one within this (relative) tolerance; they are then renormalised."""
+"""Weights must sum to one within this tolerance (or, for float32 weights, within
+``4 eps32 (1 + log2 n)``, their own rounding); they are then renormalised."""
 
 _NEG_TOL = 1e-12
 """Negative weights of magnitude below this (rounding noise) are read as zero."""
@@ -31,13 +32,19 @@ COHERENT_AXIOMS = frozenset(
 
 
 def _as_float_array(x: ArrayLike, name: str, owner: str) -> NDArray[np.float64]:
-    arr = np.asarray(x)
+    try:
+        arr = np.asarray(x)
+    except (ValueError, OverflowError) as exc:  # ragged nesting, ints beyond float range
+        raise InvalidParameterError(
+            f"The {name!r} passed to {owner} must be a rectangular array of real numbers. "
+            f"Got {type(x).__name__} that numpy cannot convert: {exc}"
+        ) from None
     if arr.dtype.kind not in "iuf":
         try:
             if arr.dtype.kind in "bcmMUSV":
                 raise TypeError
             arr = arr.astype(np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InvalidParameterTypeError(
                 f"The {name!r} passed to {owner} must be an array of real numbers. "
                 f"Got an array of dtype {arr.dtype} instead."
@@ -58,6 +65,18 @@ def check_finite(v: NDArray, owner: str, name: str = "values") -> None:
     """Raise a clear error if ``v`` holds a NaN or an infinity."""
     if not np.isfinite(v).all():
         raise _finite_error(v, name, owner)
+
+
+def mean_atoms(x: NDArray, w: NDArray | None) -> NDArray:
+    """The mean over the last axis (weights ``w``, or equal ones if None), also where the sum of
+    finite atoms would overflow."""
+    if w is not None:
+        return np.einsum("...i,...i->...", x, w)
+    with np.errstate(over="ignore"):
+        m = x.mean(axis=-1)
+        if not np.isfinite(m).all():  # a sum beyond float64's range (finite atoms near 1e308)
+            m = np.where(np.isfinite(m), m, (x / x.shape[-1]).sum(axis=-1))
+    return m
 
 
 def check_sorted_finite(vs: NDArray, owner: str) -> None:
@@ -89,7 +108,11 @@ def as_batch(
             f"The 'axis' parameter of {owner} must be an int. Got {axis!r} instead."
         )
     w = None
+    weight_eps = float(np.finfo(np.float64).eps)
     if weights is not None:
+        dtype = getattr(weights, "dtype", None)  # (lists of Python floats: float64)
+        if dtype is not None and np.dtype(dtype).kind == "f":
+            weight_eps = float(np.finfo(dtype).eps)  # float32 weights sum to 1 to float32's
         w = _as_float_array(weights, "weights", owner)
         try:
             v, w = np.broadcast_arrays(v, w)
@@ -129,12 +152,14 @@ def as_batch(
             )
         w = np.maximum(w, 0.0)
     total = w.sum(axis=-1)
-    bad = np.abs(total - 1.0) > WEIGHT_TOL
+    # (weights normalised in their own precision sum to 1 within about eps log2(n))
+    tol = max(WEIGHT_TOL, 4.0 * weight_eps * (1.0 + np.log2(w.shape[-1])))
+    bad = np.abs(total - 1.0) > tol
     if bad.any():
         worst = float(total[bad].flat[0])
         raise InvalidParameterError(
             f"The 'weights' passed to {owner} must sum to 1 along axis {axis} (within "
-            f"{WEIGHT_TOL:g}). Got a sum of {worst!r} instead; divide by the sum to normalise."
+            f"{tol:g}). Got a sum of {worst!r} instead; divide by the sum to normalise."
         )
     return v, w / total[..., None]
 

@@ -91,7 +91,8 @@ class Distortion(RiskMeasure):
             raise InvalidParameterError(
                 f"The 'g' parameter of {owner} must be non-decreasing on [0, 1]."
             )
-        return bool((np.diff(out, 2) <= 1e-9).all())
+        # concave on the grid up to rounding (a curvature g'' above 1e-7 is not rounding)
+        return bool((np.diff(out, 2) <= 1e-13).all())
 
     def _weights_sorted(self, ws: NDArray) -> NDArray:
         """Distorted masses g(c_i) - g(c_{i-1}) of sorted atoms."""

@@ -76,11 +76,28 @@ def _evar_rows(
     with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
         for i in range(0, n_rows, width):
             sl = slice(i, i + width)
-            value[sl], Q = _evar_block(v[sl], None if w is None else w[sl], alpha, a, ws,
-                                       want_q, owner, v)
+            vb, wb = v[sl], None if w is None else w[sl]
+            try:
+                value[sl], Q = _evar_block(vb, wb, alpha, a, ws, want_q, owner, v)
+            except _TinyRange as tiny:
+                # EVaR(c Z) = c EVaR(Z) for c > 0, and the envelope does not change: rows of a
+                # subnormal range are scaled by 2^600 (exactly), the others kept
+                scale = np.where(tiny.rows, 2.0**600, 1.0)
+                vs = vb if wb is None else np.where(wb > 0, vb, 0.0)  # (ignored atoms)
+                value[sl], Q = _evar_block(vs * scale[:, None], wb, alpha, a, ws, want_q,
+                                           owner, v)
+                value[sl] /= scale
             if want_q:
                 q[sl] = Q.T
     return value, q
+
+
+class _TinyRange(Exception):
+    """Raised by ``_shift_and_scale`` for rows whose range is of subnormal size."""
+
+    def __init__(self, rows: NDArray) -> None:
+        super().__init__("rows of subnormal range")
+        self.rows = rows
 
 
 class _Workspace:
@@ -111,7 +128,10 @@ def _evar_block(vb: NDArray, wb: NDArray | None, alpha: float, a: float, ws: _Wo
         W, W32 = ws.w[:, :k], ws.w32[:, :k]
     m, top, p_min, mean, inv_sigma, x_top = _shift_and_scale(vb, wb, U, X, W, W32, ws.t,
                                                              owner, v)
-    degenerate = alpha <= p_min
+    # P(Z = min Z) >= alpha: EVaR = min Z. Also where p_min is alpha up to its rounding (a count
+    # times 1/n, or renormalised weights, one ulp below alpha): there -log(p_min) <= log(1/alpha)
+    # leaves no tilt with KL = log(1/alpha) below the bound K = -log(p_min) (the solver's root).
+    degenerate = (alpha <= p_min) | (a >= -np.log(p_min))
     shift = None if W is None else _shift(p_min)  # (equal weights: p_min >= 1 / n)
     z = np.zeros(k)
     mu = mean if alpha == 1.0 else np.zeros(k)
@@ -189,11 +209,17 @@ def _shift_and_scale(vb: NDArray, wb: NDArray | None, U: NDArray, X: NDArray,
         u *= sig  # the moments below are of order 1 whatever the scale of v
         np.copyto(x, u)
     if W is None:
-        p_min *= scale
+        p_min /= n  # (a count: exactly rounded, unlike count * (1 / n))
     bad = ~(r2 - r1 * r1 > 1e-6 * r2)  # cancellation, or u^2 out of range: sigma anew
     if bad.any():
         d = U[:, bad]
-        t = 1.0 / np.max(d, axis=0)  # first bring u to [0, 1]
+        d_max = np.max(d, axis=0)
+        t = 1.0 / d_max  # first bring u to [0, 1]
+        tiny = (d_max > 0) & ~(t < np.inf)  # a range of subnormal size: 1 / sigma overflows
+        if tiny.any():
+            rows = np.zeros(k, dtype=bool)
+            rows[np.flatnonzero(bad)[tiny]] = True
+            raise _TinyRange(rows)
         np.copyto(t, 1.0, where=~(t < np.inf))
         d *= t
         d -= _colsum(d) * scale if W is None else _coldot(d, W[:, bad])

@@ -12,12 +12,9 @@ from numpy.typing import NDArray
 
 from riskrl._validation import Interval
 from riskrl.risk._base import RiskMeasure, check_finite, float_param
+from riskrl.risk._base import mean_atoms as _mean
 
 __all__ = ["MeanSemideviation", "EntropicRisk", "MeanVariance"]
-
-
-def _mean(x: NDArray, w: NDArray | None) -> NDArray:
-    return x.mean(axis=-1) if w is None else np.einsum("...i,...i->...", x, w)
 
 
 def _support_min(v: NDArray, w: NDArray | None) -> NDArray:
@@ -112,7 +109,9 @@ class EntropicRisk(RiskMeasure):
     Monotone, translation invariant and concave (``rho <= E Z``) but not positively
     homogeneous, so ``is_coherent = False``. ``theta -> 0`` gives the mean; for
     ``Z ~ N(mu, sigma^2)``, ``rho = mu - theta sigma^2 / 2``. Computed as a log-sum-exp
-    shifted by the minimum (no overflow). String form ``"entropic:THETA"``.
+    shifted by the minimum (no overflow), with ``log1p`` and ``expm1`` where ``E exp(-theta u)``
+    is near 1 (small ``theta``: no cancellation, so ``rho <= E Z`` holds to rounding). String
+    form ``"entropic:THETA"``.
 
     Parameters
     ----------
@@ -141,7 +140,15 @@ class EntropicRisk(RiskMeasure):
         u = v - m[..., None]
         if w is not None:
             u = np.where(w > 0, u, 0.0)
-        return m - np.log(_mean(np.exp(-self.theta * u), w)) / self.theta
+        t = -self.theta * u
+        mean_exp = _mean(np.exp(t), w)
+        # Near the mean (small theta u) log(E e^t) cancels: log1p(E[e^t - 1]) keeps every digit.
+        # Where E e^t is small, log1p(-(1 - E e^t)) would lose P(Z = min Z) instead: log.
+        near = mean_exp > 0.5
+        log_mean = np.log(np.where(near, 1.0, mean_exp))
+        if np.any(near):
+            log_mean = np.where(near, np.log1p(_mean(np.expm1(t), w)), log_mean)
+        return m - log_mean / self.theta
 
 
 class MeanVariance(RiskMeasure):

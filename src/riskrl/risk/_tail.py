@@ -20,6 +20,7 @@ from riskrl.risk._base import (
     check_finite,
     check_sorted_finite,
     float_param,
+    mean_atoms,
     sort_atoms,
     unsort,
 )
@@ -44,9 +45,7 @@ class Expectation(RiskMeasure):
 
     def _value(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
         check_finite(v, owner)
-        if w is None:
-            return v.mean(axis=-1)
-        return np.einsum("...i,...i->...", v, w)
+        return mean_atoms(v, w)
 
     def _envelope(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
         check_finite(v, owner)
