@@ -203,3 +203,48 @@ def test_reproduction_writes_plot_parquet_and_table(tmp_path):
     ra = long[long["algo"] == "RA-PbRL"]
     np.testing.assert_allclose(table.loc[table["algorithm"] == "RA-PbRL", "final_regret"],
                                ra["regret"].sum())
+
+
+def test_act_follows_the_history_in_order():
+    """act() tracks the episode's history: a skipped step raises (it used to answer from an
+    arbitrary history); asking again at the same step and state gives the same action."""
+    emb = visit_count_embedding(TINY)
+    agent = RAPbRL(TINY, alpha=0.3, embedding=emb, seed=0)
+    agent.learn(6, _teacher(emb, 1))
+    policy = agent.policy()
+    with pytest.raises(InvalidParameterError, match=r"steps 0, 1, 2, \.\.\. in order.*Got step 2"):
+        RAPbRL.load(_saved(agent), TINY).act(1, 2)
+    a0 = agent.act(0, 0)
+    assert agent.act(0, 0) == a0
+    a1 = agent.act(1, 1)
+    assert agent.act(1, 1) == a1
+    assert a1 == int(policy.actions[1][int(policy.tree.child[0][0, 0, a0]), 1])
+    with pytest.raises(InvalidParameterError, match=r"Got step 1 after step 1"):
+        agent.act(0, 1)  # the same step, another state: not the next step
+    agent.act(0, 0)  # a new episode
+    with pytest.raises(InvalidParameterError, match=r"Got step 2 after step 0"):
+        agent.act(1, 2)
+
+
+def _saved(agent):
+    import tempfile
+
+    path = tempfile.mkdtemp()
+    agent.save(path)
+    return path
+
+
+def test_inspection_before_learning_raises_clearly():
+    agent = RAPbRL(TINY, seed=0)
+    for call in (agent.replan, lambda: agent.pair_gap(None, None),
+                 lambda: agent.in_kept_set(None), agent.probe_points):
+        with pytest.raises(InvalidParameterError, match=r"no training state: \w+\(\) needs"):
+            call()
+
+
+def test_numpy_bool_stationary_saves(tmp_path):
+    emb = visit_count_embedding(TINY)
+    agent = RAPbRL(TINY, alpha=0.3, embedding=emb, stationary=np.False_, seed=0)
+    agent.learn(3, _teacher(emb, 1))
+    agent.save(tmp_path / "a")
+    assert RAPbRL.load(tmp_path / "a", TINY).get_params()["stationary"] is False

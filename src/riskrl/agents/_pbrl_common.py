@@ -371,12 +371,26 @@ class PbRLBase(BaseAgent):
         return self._best
 
     def act(self, observation: Any, step: int) -> int:
-        """Action of :meth:`policy` (tracks the episode's history; resets at step 0)."""
+        """Action of :meth:`policy` at ``step`` (0-based) of an episode.
+
+        The policy depends on the episode's history, which ``act`` tracks: call it at steps
+        0, 1, 2, ... in order (step 0 starts a new episode; asking again at the same step and
+        state returns the same action). Any other order raises, since the history of the
+        skipped steps is unknown.
+        """
         tree = self.policy().tree
         owner = f"{type(self).__name__}.act"
         step = check_step(step, self.trans_.H, owner)
         s = check_state(observation, self.trans_.S, owner)
-        if step == 0 or getattr(self, "_act_step", None) != step - 1:
+        last = getattr(self, "_act_step", None)
+        if step > 0 and last == step and self._act_prev[0] == s:
+            return self._act_prev[1]  # the same query again
+        if step > 0 and last != step - 1:
+            raise InvalidParameterError(
+                f"{owner} follows a history-dependent policy: call it at steps 0, 1, 2, ... in "
+                f"order within an episode. Got step {step} after "
+                f"{'no call' if last is None else f'step {last}'}; start the episode at step 0.")
+        if step == 0:
             self._act_node = 0
         else:
             ps, pa = self._act_prev

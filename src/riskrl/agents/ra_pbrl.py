@@ -87,6 +87,7 @@ import numpy as np
 from riskrl._validation import Interval, StrOptions
 from riskrl.agents._pbrl_common import PbRLBase
 from riskrl.agents._pbrl_pair_search import PairSearch, _unique, brute_force_pair
+from riskrl.errors import InvalidParameterError
 from riskrl.planning._traj_engine import (
     solve_nested,
 )
@@ -233,6 +234,7 @@ class RAPbRL(PairSearch, PbRLBase):
 
         For inspection: ``agent.set_params(n_oracle_points=64).replan()`` searches wider.
         """
+        self._check_planned("replan", needs_plan=False)
         self._validate_params()
         self._replan(self._last_replan)
         return self.pair_
@@ -289,20 +291,37 @@ class RAPbRL(PairSearch, PbRLBase):
         self.timings_["pair"] += time.perf_counter() - t0
 
     # --- inspection -----------------------------------------------------------------------
+    def _check_planned(self, method: str, needs_plan: bool = True) -> None:
+        """A clear error where ``method`` needs the training state (or a plan of this
+        process: a loaded agent keeps its estimates, not its last plan's probe points)."""
+        name = type(self).__name__
+        if not hasattr(self, "_last_replan"):
+            fitted = hasattr(self, "trans_")
+            raise InvalidParameterError(
+                f"This {name} has no training state: {method}() needs the data of learn(n_episodes, "
+                f"teacher)" + (" in this process (a loaded agent keeps its estimates and best "
+                               "policy, not its last plan)." if fitted else "; call it first."))
+        if needs_plan and not hasattr(self, "conf_"):
+            raise InvalidParameterError(
+                f"This {name} has not planned yet: call learn() or replan() before {method}().")
+
     def pair_gap(self, pi1: HistoryPolicy, pi2: HistoryPolicy) -> float:
         """The joint gap max_z V^pi1_z - V^pi2_z over the last plan's probe points."""
+        self._check_planned("pair_gap")
         c = self.conf_
         return float((self._values_at(c, pi1, c["models"], c["W"])
                       - self._values_at(c, pi2, c["models"], c["W"])).max())
 
     def in_kept_set(self, policy: Any) -> bool:
         """Whether ``policy`` passes the last plan's elimination test UCB >= max LCB."""
+        self._check_planned("in_kept_set")
         pi = getattr(policy, "policy", policy)
         ucb = self._bounds(self.conf_, pi)["ucb"]
         return bool(ucb >= self._lcb_max - 1e-9 * max(1.0, abs(self._lcb_max)))
 
     def probe_points(self) -> tuple[list[np.ndarray], np.ndarray]:
         """The last plan's probe models and weights, plus its pair-specific points."""
+        self._check_planned("probe_points")
         c = self.conf_
         return list(c["models"]), np.array(c["W"])
 
