@@ -345,6 +345,23 @@ def test_simulator_is_seeded_and_leaves_episode_untouched():
     assert ra[4]["wealth"] == rb[4]["wealth"]
 
 
+def test_neighbour_memo_refills_when_full(monkeypatch):
+    """When the memo is full it is cleared, and then every window of the batch is searched
+    again (windows memoised earlier used to be missing: KeyError); results are the same as
+    with an empty memo."""
+    from riskrl.envs import forex
+
+    monkeypatch.setattr(forex, "_CACHE_SIZE", 10)
+    env, fresh = ForexTradingEnv(), ForexTradingEnv()
+    states = np.array([env.reset(options={"start": t})[0] for t in range(12, 24)])
+    env.sample_transitions(states[:8], np.ones(8, int), 2, np.random.default_rng(0))
+    batch = np.concatenate([states[:4], states[8:], states[:2]])  # 4 seen, 4 new, repeats
+    got = env.sample_transitions(batch, np.ones(10, int), 3, np.random.default_rng(1))
+    assert len(env._nbr_cache) == 8  # cleared, then the batch's distinct windows
+    want = fresh.sample_transitions(batch, np.ones(10, int), 3, np.random.default_rng(1))
+    assert all(np.array_equal(x, y) for x, y in zip(got, want, strict=True))
+
+
 def test_simulator_marginal_matches_training_returns(raw, train_env):
     _, z_r, z_v, _ = _train_features(raw)
     rng = np.random.default_rng(2024)

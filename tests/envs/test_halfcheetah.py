@@ -152,6 +152,32 @@ def test_bad_action_shape():
     env.close()
 
 
+@pytest.mark.parametrize("value", [np.nan, 1.5, -100.0])
+def test_bad_action_values(value):
+    """Non-finite or out-of-box actions raise (MuJoCo clamped the control but charged the
+    control cost of the raw action: -6000 against reward_bounds (-70.6, 20))."""
+    env = RiskyHalfCheetahEnv(horizon=5)
+    env.reset(seed=0)
+    action = np.zeros(6)
+    action[2] = value
+    with pytest.raises(InvalidParameterError, match=r"finite and in the action box \[-1.0, 1.0\]"):
+        env.step(action)
+    lo, hi = env.reward_bounds
+    assert lo <= env.step(np.ones(6))[1] <= hi  # the box's corner is fine
+    env.close()
+
+
+def test_step_after_the_horizon_raises():
+    env = RiskyHalfCheetahEnv(horizon=3)
+    env.reset(seed=0)
+    assert [env.step(np.zeros(6))[3] for _ in range(3)] == [False, False, True]
+    with pytest.raises(InvalidParameterError, match=r"after the episode ended; call reset"):
+        env.step(np.zeros(6))
+    env.reset(seed=1)
+    env.step(np.zeros(6))
+    env.close()
+
+
 def test_missing_mujoco_gives_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "mujoco", None)  # `import mujoco` now raises ImportError
     for name in [m for m in sys.modules if m.startswith("gymnasium.envs.mujoco")]:

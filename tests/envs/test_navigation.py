@@ -260,3 +260,20 @@ def test_bad_actions_and_states_raise_clear_errors(call, error, match):
 def test_bad_constructor_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
         RobotNavigationEnv(**kwargs)
+
+
+def test_info_reports_a_fall_also_when_the_cliff_restarts():
+    """With cliff="restart" the robot is back at the start after a fall, so in_cliff is False;
+    info["fell"] says what happened (the penalty was paid)."""
+    for cliff, in_cliff in (("restart", False), ("penalty", True)):
+        env = RobotNavigationEnv(cliff=cliff, slip=0.0)
+        env.reset(seed=0, options={"state": (5.0, 1.5)})
+        _, r, _, _, info = env.step(1)  # down into the cliff
+        assert info["fell"] and info["in_cliff"] is in_cliff and r < -1.0
+        _, _, _, _, info = env.step(0)  # up: no fall
+        assert not info["fell"]
+
+
+def test_unknown_reset_options_raise():
+    with pytest.raises(InvalidParameterError, match=r"unknown options \['sate'\]; the valid key is 'state'"):
+        RobotNavigationEnv().reset(options={"sate": (1.0, 1.0)})

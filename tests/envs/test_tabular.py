@@ -329,3 +329,17 @@ def test_risky_shortcut_structure_and_validation():
         risky_shortcut(crash_reward=1.0)
     with pytest.raises(InvalidParameterError, match="'horizon'"):
         risky_shortcut(horizon=2)
+
+
+def test_unknown_reset_options_raise():
+    env = TabularMDPEnv(random_mdp(2, 2, 3, rng=0))
+    with pytest.raises(InvalidParameterError, match=r"unknown options \['sate'\]"):
+        env.reset(options={"sate": 1})
+
+
+@pytest.mark.parametrize("name", ["stationary", "plant_risky_action"])
+def test_random_mdp_flags_must_be_bools(name):
+    """A string "False" (a config value) is truthy: refused, not read as True."""
+    with pytest.raises(InvalidParameterTypeError, match=rf"'{name}' parameter of random_mdp must be a bool"):
+        random_mdp(3, 2, 3, rng=0, **{name: "False"})
+    assert random_mdp(3, 2, 3, rng=0, stationary=np.True_).is_stationary

@@ -135,6 +135,24 @@ def test_risk_string_form_and_seeded_simulation():
          InvalidParameterError, "'step'"),
         (lambda e: GridPlanner(e, Expectation(), 1.0, 4).evaluate(lambda h, p: p[:, 0] * 0 + 5),
          InvalidParameterError, "one int action"),
+        # (lookahead(-1) backed up V_[0] silently; NaN positions gave an IndexError)
+        (lambda e: GridPlanner(e, Expectation(), 1.0, 4).plan().lookahead(-1, np.ones((1, 2))),
+         InvalidParameterError, r"'step' parameter of GridPlanner.lookahead"),
+        (lambda e: GridPlanner(e, Expectation(), 1.0, 4).plan().lookahead(99, np.ones((1, 2))),
+         InvalidParameterError, r"'step' parameter of GridPlanner.lookahead"),
+        (lambda e: GridPlanner(e, Expectation(), 1.0, 4).plan().act(0, [[np.nan, 1.0]]),
+         InvalidParameterError, r"'positions' must lie in the room .* Got \[nan, 1.0\]"),
+        (lambda e: (lambda g: g.value_at(g.V_[0], [50.0, 1.0]))(
+            GridPlanner(e, Expectation(), 1.0, 4).plan()),
+         InvalidParameterError, r"'positions' must lie in the room"),
+        (lambda e: simulate(e, _fixed_policy, 3, start=[np.nan, np.nan]),
+         InvalidParameterError, r"'start' must lie in the room"),
+        (lambda e: simulate(e, _fixed_policy, 3, start=[50.0, 50.0]),
+         InvalidParameterError, r"'start' must lie in the room"),
+        (lambda e: simulate(e, _fixed_policy, 3, start=[11.5, 0.5]),
+         InvalidParameterError, r"'start' of simulate must lie outside the goal disc"),
+        (lambda e: no_slip_route(e, _fixed_policy, start=[11.5, 0.5]),
+         InvalidParameterError, r"'start' of no_slip_route must lie outside the goal"),
     ],
 )
 def test_bad_parameters_raise_clear_errors(make, error, match):

@@ -217,3 +217,12 @@ def test_one_pass_shortfall_functions_match_one_dp_per_budget():
         plan = static_cvar_plan(m, 0.15)
         v, p = static_policy_distribution(m, plan)
         assert _brute.cvar_of_atoms(v, p, 0.15) == pytest.approx(plan.value, abs=1e-10)
+
+
+def test_plan_act_refuses_a_nan_accumulated_reward():
+    """abs(level - nan) > tol is False: a NaN budget used to pass the attainability check."""
+    plan = static_cvar_plan(random_mdp(2, 2, 3, rng=0), 0.5)
+    with pytest.raises(InvalidParameterError, match=r"'history_or_budget' .* finite .* Got nan"):
+        plan.act(0, 1, float("nan"))
+    with pytest.raises(InvalidParameterError, match=r"finite"):
+        plan.act(0, 1, [(0, 0, float("nan"))])

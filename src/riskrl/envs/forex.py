@@ -347,10 +347,12 @@ class ForexTradingEnv(gymnasium.Env):
         """
         ids = [row.tobytes() for row in keys]
         cache = self._nbr_cache
-        todo = [i for i, key in enumerate(ids) if key not in cache]
+        first = list({key: i for i, key in reversed(list(enumerate(ids)))}.values())
+        todo = [i for i in first if ids[i] not in cache]  # (one per distinct window)
         if todo:
             if len(cache) + len(todo) > _CACHE_SIZE:
-                cache.clear()
+                cache.clear()  # then every window of this batch is searched afresh
+                todo = first
             _, found = self._tree.query(keys[todo] * self._key_scale, k=self.n_neighbors)
             found = np.asarray(found, dtype=np.intp).reshape(len(todo), self.n_neighbors)
             for i, row in zip(todo, found):

@@ -244,12 +244,23 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
         return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._t >= self.horizon:
+            raise InvalidParameterError("step() called after the episode ended; call reset().")
         action = np.asarray(action)
         if action.shape != self.action_space.shape:
             raise InvalidParameterError(
                 f"RiskyHalfCheetahEnv.step: the action must have shape "
                 f"{self.action_space.shape}. Got shape {action.shape} ({action!r})."
             )
+        box = self.action_space
+        if not (np.isfinite(action).all() and np.all(action >= box.low)
+                and np.all(action <= box.high)):
+            # (MuJoCo would clamp the control but charge the control cost of the raw action,
+            # outside reward_bounds; NaN makes the simulation unstable)
+            raise InvalidParameterError(
+                f"RiskyHalfCheetahEnv.step: the action must be finite and in the action box "
+                f"[{float(box.low.min())}, {float(box.high.max())}]^{box.shape[0]}. Got "
+                f"{action!r}; clip it (e.g. gymnasium.wrappers.ClipAction).")
         obs, _, terminated, _, info = self.mujoco_env.step(action)
         nominal = float(info["reward_forward"])
         uniform = self.np_random.random()  # drawn on every step: the stream is velocity-free

@@ -333,12 +333,14 @@ class RobotNavigationEnv(gymnasium.Env):
             return ends, rewards, np.asarray(terminated, dtype=bool), goal, fell
         return ends, rewards, np.asarray(terminated, dtype=bool)
 
-    def _absorbing_transition(self, states, actions, angles):
-        ends, rewards, terminated = self.transition(states[..., None, :], actions[..., None],
-                                                    angles)
+    def _absorbing_transition(self, states, actions, angles, return_fell=False):
+        ends, rewards, terminated, _, fell = self.transition(
+            states[..., None, :], actions[..., None], angles, return_events=True)
         done = self.is_terminal(states)[..., None]
         ends = np.where(done[..., None], states[..., None, :], ends)
         rewards = np.where(done, 0.0, rewards)
+        if return_fell:
+            return ends, rewards, terminated | done, fell & ~done
         return ends, rewards, terminated | done
 
     def sample_transitions(
@@ -407,6 +409,11 @@ class RobotNavigationEnv(gymnasium.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        unknown = set(options or {}) - {"state"}
+        if unknown:
+            raise InvalidParameterError(
+                f"RobotNavigationEnv.reset got unknown options {sorted(unknown)!r}; the valid key "
+                "is 'state'.")
         state = None if options is None else options.get("state")
         if state is None:
             self._position = self._start.copy()
@@ -444,8 +451,8 @@ class RobotNavigationEnv(gymnasium.Env):
         if self._done:
             raise InvalidParameterError("step() called after the episode ended; call reset().")
         angle = self.np_random.uniform(-np.pi, np.pi, size=(1, 1))
-        ends, rewards, terms = self._absorbing_transition(
-            self._position[None], np.array([int(action)]), angle)
+        ends, rewards, terms, fell = self._absorbing_transition(
+            self._position[None], np.array([int(action)]), angle, return_fell=True)
         self._position = ends[0, 0].copy()
         reward, terminated = float(rewards[0, 0]), bool(terms[0, 0])
         self._t += 1
@@ -453,7 +460,8 @@ class RobotNavigationEnv(gymnasium.Env):
         self._done = terminated or truncated
         self._path.append(self._position.copy())
         info = {"step": self._t, "reached_goal": terminated and reward == self.goal_reward,
-                "in_cliff": bool(self.in_cliff(self._position[None])[0])}
+                "in_cliff": bool(self.in_cliff(self._position[None])[0]),
+                "fell": bool(fell[0, 0])}  # (with cliff="restart" the robot is back at the start)
         return self._position.copy(), reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ render

@@ -337,6 +337,11 @@ class TabularMDPEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        unknown = set(options or {}) - {"state"}
+        if unknown:
+            raise InvalidParameterError(
+                f"{type(self).__name__}.reset got unknown options {sorted(unknown)!r}; the valid "
+                "key is 'state'.")
         state = None if options is None else options.get("state")
         if state is None:
             self._state = int(self.model.sample_initial(self.np_random))
@@ -513,6 +518,10 @@ def random_mdp(S: int, A: int, H: int, rng: np.random.Generator | int | None = N
     validate_parameter("risk_prob", risk_prob, [Interval(Real, 0, 1, closed="neither")], owner)
     validate_parameter("initial_state", initial_state,
                        [Interval(Integral, 0, S - 1, closed="both")], owner)
+    for name, value in (("stationary", stationary), ("plant_risky_action", plant_risky_action)):
+        if not isinstance(value, bool | np.bool_):  # (a string "False" would read as true)
+            raise InvalidParameterTypeError(
+                f"The {name!r} parameter of {owner} must be a bool. Got {value!r} instead.")
     if plant_risky_action and (S < 2 or A < 2 or initial_state == S - 1):
         raise InvalidParameterError(
             f"{owner} with plant_risky_action=True needs S >= 2, A >= 2 and an initial state "

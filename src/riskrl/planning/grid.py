@@ -201,14 +201,16 @@ class GridPlanner:
     def value_at(self, V: np.ndarray, positions: np.ndarray) -> np.ndarray | float:
         """Bilinear interpolation of a grid function ``V`` (nx, ny) at ``positions`` (..., 2)."""
         self._setup()
-        p = np.asarray(positions, dtype=np.float64)
+        p = _check_positions(self._env, positions, "positions", f"{type(self).__name__}.value_at")
         out = self._interpolate(np.asarray(V, dtype=np.float64), self._weights(p))
         return float(out) if p.ndim == 1 else out
 
     def lookahead(self, step: int, positions: np.ndarray) -> np.ndarray:
         """Q_step at arbitrary positions (N, 2) by one exact backup of ``V_[step + 1]``."""
         self._check_fitted()
-        p = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        owner = f"{type(self).__name__}.lookahead"
+        validate_parameter("step", step, [Interval(Integral, 0, self._env.horizon - 1)], owner)
+        p = _check_positions(self._env, positions, "positions", owner).reshape(-1, 2)
         actions = np.arange(self.n_actions_)
         nxt, rew, term = self._env.transition(p[:, None, None, :], actions[None, :, None],
                                               self.angles_[None, None, :])
@@ -252,6 +254,36 @@ class GridPlanner:
 def _start_of(base: Any) -> np.ndarray:
     start = getattr(base, "start", None)
     return np.asarray(base.reset()[0] if start is None else start, dtype=np.float64)
+
+
+def _check_positions(base: Any, positions: Any, name: str, owner: str) -> np.ndarray:
+    """``positions`` (..., 2) as float64, finite and in the room (else a clear error)."""
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim == 0 or p.shape[-1] != 2:
+        raise InvalidParameterError(
+            f"The {name!r} of {owner} must be positions of shape (..., 2). Got shape "
+            f"{p.shape!r} instead.")
+    check = getattr(base, "_check_states", None)
+    if check is not None:
+        check(p.reshape(-1, 2), name)
+    elif not np.isfinite(p).all():
+        raise InvalidParameterError(f"The {name!r} of {owner} must be finite.")
+    return p
+
+
+def _check_start(base: Any, start: Any, owner: str) -> np.ndarray:
+    """The start of a rollout: the env's, or ``start`` (2,) in the room, not terminal."""
+    if start is None:
+        return _start_of(base)
+    p = _check_positions(base, start, "start", owner)
+    if p.shape != (2,):
+        raise InvalidParameterError(
+            f"The 'start' of {owner} must be one position (x, y). Got shape {p.shape!r}.")
+    if base.is_terminal(p[None])[0]:
+        raise InvalidParameterError(
+            f"The 'start' of {owner} must lie outside the goal disc and the absorbing cliff. "
+            f"Got {p.tolist()!r} instead.")
+    return p
 
 
 def _actions(policy: Policy, step: int, positions: np.ndarray, n_actions: int) -> np.ndarray:
@@ -329,7 +361,7 @@ def simulate(env: Any, policy: Policy, n_episodes: int = 2000,
     validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)], "simulate")
     rng = check_random_state(seed, "seed")
     H = base.horizon
-    x0 = _start_of(base) if start is None else np.asarray(start, dtype=np.float64)
+    x0 = _check_start(base, start, "simulate")
     paths = np.full((n_episodes, H + 1, 2), np.nan)
     paths[:, 0] = x0
     pos = np.repeat(x0[None], n_episodes, 0)
@@ -360,7 +392,7 @@ def no_slip_route(env: Any, policy: Policy, start: np.ndarray | None = None) -> 
     Stops on termination or after H steps; for pictures and the route summaries of the study.
     """
     base = _check_env(env, "no_slip_route")
-    p = _start_of(base) if start is None else np.asarray(start, dtype=np.float64)
+    p = _check_start(base, start, "no_slip_route")
     path = [p]
     for h in range(base.horizon):
         a = _actions(policy, h, p[None], base.action_space.n)

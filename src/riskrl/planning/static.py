@@ -34,6 +34,7 @@ variational formula CVaR_alpha(Z) = sup_b {b - E[(b - Z)^+] / alpha}).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from numbers import Integral, Real
@@ -225,6 +226,10 @@ class StaticCVaRPlan:
             raise InvalidParameterTypeError(
                 "The 'history_or_budget' of StaticCVaRPlan.act must be the accumulated reward "
                 f"(a float) or a list of (s, a, r) tuples. Got {history_or_budget!r} instead.")
+        if not math.isfinite(c):
+            raise InvalidParameterError(
+                "The 'history_or_budget' of StaticCVaRPlan.act must give a finite accumulated "
+                f"reward. Got {c!r} instead.")
         levels = self.levels[int(step)]
         i = int(_nearest(levels, np.array([c]))[0])
         if abs(levels[i] - c) > self.tol:
