@@ -72,6 +72,14 @@ RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
       '{"delta": null}', "--out", "{tmp}/r"], "key 'algo_kwargs.delta' is null"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--root-seed", "3",
       "--out", "{tmp}/r"], "--root-seed is the root of --n-seeds"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--env-kwargs",
+      "model=random,stationary=None", "--out", "{tmp}/r"],
+     "--env-kwargs: stationary=None is not a value"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--env-kwargs",
+      "model=random,S=4.0.1", "--out", "{tmp}/r"],
+     "--env-kwargs: the value of 'S' is not valid TOML: '4.0.1'"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--algo-kwargs",
+      "beta=1,beta=2", "--out", "{tmp}/r"], "--algo-kwargs: key 'beta' is given twice"),
     (["evaluate", "{tmp}/nowhere", "--seed", "-1"],
      "'seed' parameter of evaluate_run must be an int in [0, inf). Got -1"),
     (["reproduce", "ra-pbrl-static", "--quick", "--seeds", "-1", "--out", "{tmp}/rp"],
@@ -191,3 +199,52 @@ def test_sweep_summary_one_row_per_episodes_value(tmp_path):
         assert float(r[5]) == pytest.approx(last["return"].mean(), abs=6e-4)
         regret = cell.groupby("seed")["regret"].sum().mean()
         assert float(r[6]) == pytest.approx(regret, abs=6e-4)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("stationary=False", {"stationary": False}),
+    ("stationary=FALSE,plant_risky_action=True", {"stationary": False,
+                                                  "plant_risky_action": True}),
+    ("stationary=false", {"stationary": False}),
+    ("model=random,S=4,A=3,H=6", {"model": "random", "S": 4, "A": 3, "H": 6}),
+    ("risk_prob=0.02,reward_high=2.5", {"risk_prob": 0.02, "reward_high": 2.5}),
+    ('w_star=[0.1, 0.2],name="a b"', {"w_star": [0.1, 0.2], "name": "a b"}),
+    ("w_star=[1,2,3],cap=2", {"w_star": [1, 2, 3], "cap": 2}),
+    ("kind=capped_visit,over=state", {"kind": "capped_visit", "over": "state"}),
+    ("x=Inf", {"x": float("inf")}),
+])
+def test_parse_kwargs_values(text, expected):
+    from riskrl.cli import _parse_kwargs
+
+    got = _parse_kwargs(text, "--env-kwargs")
+    assert got == expected
+    assert all(type(got[k]) is type(v) for k, v in expected.items())  # False, not "False"
+
+
+def test_run_env_kwargs_false_is_a_boolean(tmp_path):
+    """--env-kwargs stationary=False must reach random_mdp as False (the string "False" is
+    truthy: the model would silently be stationary)."""
+    import tomllib
+
+    from riskrl.experiments.algorithms import build_env
+
+    out = tmp_path / "r"
+    result = invoke("run", "--algo", STANDIN, "--env", "riskrl/TabularMDP-v0", "--episodes",
+                    "2", "--env-kwargs", "model=random,S=3,A=2,H=3,stationary=False",
+                    "--out", str(out), "--quiet")
+    assert result.exit_code == 0, result.output
+    with open(out / "config.toml", "rb") as fh:
+        saved = tomllib.load(fh)["env_kwargs"]
+    assert saved["stationary"] is False
+    _, model = build_env("riskrl/TabularMDP-v0", saved, 0)
+    assert not model.is_stationary
+
+
+def test_kwargs_help_states_the_rule():
+    import re
+
+    result = invoke("run", "--help")
+    assert result.exit_code == 0
+    text = re.sub(r"[\s│]+", " ", result.output)  # rich's box and line wrapping
+    assert "true/false in any case are booleans" in text
+    assert "none/null or a broken number, list or string is an error" in text

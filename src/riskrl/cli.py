@@ -19,6 +19,7 @@ they are caught here, at the boundary, and nowhere else.
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -78,8 +79,49 @@ class RiskrlValueError(RiskrlError, ValueError):
     """A malformed command-line value."""
 
 
+#: How ``key=value`` values are read (the ``--env-kwargs`` etc. help text).
+KWARGS_RULE = ("JSON object, or key=value pairs separated by commas whose values are TOML "
+               "(3, 0.5, true, \"s\", [1, 2]); true/false in any case are booleans, a bare "
+               "word is a string (model=random), and none/null or a broken number, list or "
+               "string is an error")
+
+#: Bare words read as a literal in any case (TOML only knows true, false, inf, nan).
+_WORD_LITERALS: dict[str, Any] = {"true": True, "false": False, "inf": float("inf"),
+                                  "+inf": float("inf"), "-inf": float("-inf"),
+                                  "nan": float("nan")}
+#: Separates key=value pairs: a comma followed by ``key=`` (a list value keeps its commas).
+_PAIR_SPLIT = re.compile(r",(?=\s*[A-Za-z_][\w.-]*\s*=)")
+_BARE_WORD = re.compile(r"[A-Za-z_][\w.:/-]*")
+
+
+def _parse_value(key: str, raw: str, flag: str) -> Any:
+    """One ``key=value`` value (see :data:`KWARGS_RULE`)."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    word = raw.lower()
+    if word in _WORD_LITERALS:
+        return _WORD_LITERALS[word]
+    if word in ("none", "null"):
+        raise RiskrlValueError(
+            f"{flag}: {key}={raw} is not a value: TOML (config.toml) has no null. Leave {key} "
+            "out to use its default.")
+    if not _BARE_WORD.fullmatch(raw):
+        raise RiskrlValueError(
+            f"{flag}: the value of {key!r} is not valid TOML: {raw!r}. Write numbers as 3 or "
+            f"0.5, booleans as true/false, lists as [1, 2], strings as \"...\" (a bare word "
+            "such as random is a string too).")
+    return raw
+
+
 def _parse_kwargs(text: str | None, flag: str) -> dict[str, Any]:
-    """A JSON object, or ``key=value,key=value`` with TOML values (bare words are strings)."""
+    """A JSON object, or ``key=value,key=value`` with TOML values (see :data:`KWARGS_RULE`).
+
+    ``stationary=False`` is the boolean False (not the truthy string ``"False"``); a bare
+    word such as ``random`` or ``cvar:0.1`` is a string; ``x=None`` and values that look
+    like a broken literal (``1.2.3``, ``[1, 2``, ``"abc``) raise, naming the key.
+    """
     if text is None or not text.strip():
         return {}
     text = text.strip()
@@ -92,17 +134,17 @@ def _parse_kwargs(text: str | None, flag: str) -> dict[str, Any]:
             raise RiskrlValueError(f"{flag} must be a JSON object. Got {text!r}.")
         return value
     out: dict[str, Any] = {}
-    for part in text.split(","):
+    for part in _PAIR_SPLIT.split(text):
         key, sep, raw = part.partition("=")
-        if not sep or not key.strip():
+        key = key.strip()
+        if not sep or not key:
             raise RiskrlValueError(
                 f"{flag} must be a JSON object or key=value pairs separated by commas. "
                 f"Got {text!r}."
             )
-        try:
-            out[key.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key.strip()] = raw.strip()
+        if key in out:
+            raise RiskrlValueError(f"{flag}: key {key!r} is given twice.")
+        out[key] = _parse_value(key, raw.strip(), flag)
     return out
 
 
@@ -127,12 +169,17 @@ def _print_results(frame: Any, out: Path) -> None:
     cell = cell_columns(frame)  # algo, env, risk, seed and other grid axes (episodes)
     last = frame[frame["episode"] >= frame.groupby(cell)["episode"].transform("max") * 0.9]
     keys = [c for c in cell if c != "seed"]
-    table = last.groupby(keys, sort=False).agg(seeds=("seed", "nunique"),
-                                               final_return=("return", "mean")).reset_index()
+    agg = {"seeds": ("seed", "nunique"), "final_return": ("return", "mean")}
+    if "reward" in last.columns:  # what the return measures: teacher r(xi) or env return
+        agg["reward"] = ("reward", "first")
+    table = last.groupby(keys, sort=False).agg(**agg).reset_index()
     regret = frame.groupby([*keys, "seed"], sort=False)["regret"].sum(min_count=1)
     table["cum_regret"] = regret.groupby(keys, sort=False).mean().to_numpy()
+    if "reward" in table.columns:  # last: teacher (r(xi) = <w*, phi>) or env
+        table = table[[c for c in table.columns if c != "reward"] + ["reward"]]
     typer.echo(format_table(table, columns={"final_return": "return (last 10%)",
-                                            "cum_regret": "cumulative regret"}))
+                                            "cum_regret": "cumulative regret",
+                                            "reward": "reward of return"}))
     typer.echo(f"{len(frame)} rows -> {out / 'results.parquet'}")
 
 
@@ -159,12 +206,15 @@ def run(
     eval_episodes: Annotated[int | None, Opt("--eval-episodes", help="Evaluate the learned "
                                              "policy over this many episodes (default "
                                              "0).")] = None,
-    env_kwargs: Annotated[str | None, Opt("--env-kwargs", help="JSON or key=value,... (e.g. "
-                                          "model=random,S=4,A=3,H=6).")] = None,
-    algo_kwargs: Annotated[str | None, Opt("--algo-kwargs", help="JSON or "
-                                           "key=value,...")] = None,
-    teacher_kwargs: Annotated[str | None, Opt("--teacher-kwargs", help="JSON or "
-                                              "key=value,...")] = None,
+    env_kwargs: Annotated[str | None, Opt("--env-kwargs", help="Env arguments: " + KWARGS_RULE
+                                          + "; e.g. model=random,S=4,stationary=false"
+                                          ".")] = None,
+    algo_kwargs: Annotated[str | None, Opt("--algo-kwargs", help="Agent arguments, as "
+                                           "--env-kwargs (not seed, risk, alpha: use --seed, "
+                                           "--risk).")] = None,
+    teacher_kwargs: Annotated[str | None, Opt("--teacher-kwargs", help="Preference teacher "
+                                              "arguments, as --env-kwargs (e.g. "
+                                              "w_star=rewards).")] = None,
     save_agent: Annotated[bool, Opt("--save-agent/--no-save-agent", help="Save the learned "
                                     "agent (for riskrl evaluate).")] = True,
     workers: Annotated[int, Opt("--workers", help="Local worker processes.")] = 1,

@@ -206,3 +206,208 @@ def test_reward_weights_make_the_trajectory_reward_the_return(stationary, per_st
         states.append(s)
         assert teacher.reward(Trajectory(np.array(states), np.array(actions))) == \
             pytest.approx(ret, rel=1e-12, abs=1e-12)
+
+
+# --- what the return columns measure -------------------------------------------------------
+def _rollouts(env, agent, n, seed):
+    """States, actions and env returns of ``n`` episodes of ``agent.act``, seeded as the
+    runner seeds its evaluation episodes (re-derived here with a plain loop)."""
+    seeds = np.random.SeedSequence(seed, spawn_key=(3,)).generate_state(n, dtype=np.uint32)
+    out = []
+    for s in seeds:
+        obs, _ = env.reset(seed=int(s))
+        states, actions, total, done, step = [int(obs)], [], 0.0, False, 0
+        while not done:
+            a = agent.act(obs, step)
+            obs, r, term, trunc, _ = env.step(a)
+            states.append(int(obs))
+            actions.append(int(a))
+            total += float(r)
+            step += 1
+            done = term or trunc
+        out.append((np.array(states), np.array(actions), total))
+    return out
+
+
+@pytest.mark.parametrize("algo", ["ra-pbrl", "pbop", "icvar-rlhf"])
+def test_pbrl_evaluation_is_scored_by_the_teacher_reward(algo):
+    """A preference-based cell is trained and its regret measured in the teacher's
+    r(xi) = <w*, phi(xi)>; its evaluation episodes must be scored by that reward too (the
+    default non-stationary model: w* is random, unrelated to the env's R)."""
+    reason = _module_missing(algo)
+    if reason:
+        pytest.skip(reason)
+    cell = _cell(algo, eval_episodes=8)
+    result = execute_cell(cell)
+    # the same cell again (deterministic), evaluated by hand
+    env, agent, kw = build_agent(cell)
+    agent.learn(cell["episodes"], **kw)
+    teacher = kw["teacher"]
+    episodes = _rollouts(env, agent, 8, cell["seed"])
+    by_teacher = [float(teacher.w_star @ agent.embedding((s, a))) for s, a, _ in episodes]
+    by_env = [ret for _, _, ret in episodes]
+    np.testing.assert_allclose(result.eval_frame["return"].to_numpy(), by_teacher,
+                               rtol=0, atol=1e-12)
+    assert not np.allclose(by_teacher, by_env)  # the old column: the env's return
+    # training "return": the mean teacher reward of the episode's two trajectories
+    ex = agent.history_.extra
+    phi = [agent.embedding((ex[f"states{i}"][0], ex[f"actions{i}"][0])) for i in (1, 2)]
+    assert result.frame["return"].iloc[0] == pytest.approx(
+        0.5 * float(teacher.w_star @ (phi[0] + phi[1])), abs=1e-12)
+    # and both tables say so
+    assert (result.frame["reward"] == "teacher").all()
+    assert (result.eval_frame["reward"] == "teacher").all()
+
+
+def test_evaluation_of_env_reward_agents_is_the_env_return():
+    reason = _module_missing("icvar-rm")
+    if reason:
+        pytest.skip(reason)
+    cell = _cell("icvar-rm", eval_episodes=5)
+    result = execute_cell(cell)
+    env, agent, kw = build_agent(cell)
+    agent.learn(cell["episodes"], **kw)
+    np.testing.assert_array_equal(result.eval_frame["return"].to_numpy(),
+                                  [ret for _, _, ret in _rollouts(env, agent, 5, 3)])
+    assert (result.frame["reward"] == "env").all() and (result.eval_frame["reward"] == "env").all()
+
+
+def test_pbrl_teacher_reward_is_the_env_return_with_w_star_rewards():
+    """w_star = "rewards" on a stationary model: the teacher-scored evaluation equals the
+    env's return, so PbRL and env-reward agents are comparable in one sweep."""
+    reason = _module_missing("pbop")
+    if reason:
+        pytest.skip(reason)
+    cell = _cell("pbop", eval_episodes=6, env_kwargs={**TABULAR, "stationary": True},
+                 teacher_kwargs={"w_star": "rewards"})
+    result = execute_cell(cell)
+    env, agent, kw = build_agent(cell)
+    agent.learn(cell["episodes"], **kw)
+    np.testing.assert_allclose(result.eval_frame["return"].to_numpy(),
+                               [ret for _, _, ret in _rollouts(env, agent, 6, 3)],
+                               rtol=0, atol=1e-12)
+
+
+def test_sweep_config_tabular_pbrl_teacher_is_the_models_rewards():
+    """sweeps/tabular_pbrl.toml says the teacher's w* are the model's rewards: they must be
+    (a stationary model, w_star = "rewards"), and the planted risky action pays most."""
+    from pathlib import Path
+
+    from riskrl.experiments.config import load_config
+
+    path = Path(__file__).resolve().parents[2] / "sweeps" / "tabular_pbrl.toml"
+    config = load_config(path)
+    seen = set()
+    for cell in expand_grid(config):
+        if cell["algo"] in seen or _module_missing(cell["algo"]):
+            continue
+        seen.add(cell["algo"])
+        env, agent, kw = build_agent(cell)
+        model = env.unwrapped.model
+        assert model.is_stationary
+        R = np.asarray(model.R)
+        np.testing.assert_array_equal(kw["teacher"].w_star, R[0].ravel())
+        S, A = model.n_states, model.n_actions
+        w = kw["teacher"].w_star.reshape(S, A)
+        np.testing.assert_array_equal(w[: S - 1, A - 1], 1.0)  # risky action: reward_high
+        np.testing.assert_array_equal(w[S - 1], 0.0)  # the trap pays reward_low
+    assert seen
+    # and a config whose embedding could not carry the rewards would fail, not fall back
+    assert config["teacher_kwargs"]["w_star"] == "rewards"
+
+
+@pytest.mark.parametrize("kind", ["visited_indicator", "capped_visit"])
+def test_w_star_auto_is_random_for_a_non_additive_embedding(kind):
+    """"auto" gives the model's rewards only where r(xi) is then the return: not for a
+    non-additive embedding, even on a stationary model whose R[0] has the right size."""
+    from riskrl.envs.tabular import random_mdp
+    from riskrl.preferences import capped_visit_embedding, visited_indicator_embedding
+
+    model = random_mdp(3, 2, 4, rng=np.random.default_rng(7), stationary=True)
+    make = {"visited_indicator": visited_indicator_embedding,
+            "capped_visit": lambda m: capped_visit_embedding(m, cap=2)}[kind]
+    emb = make(model)
+    assert emb.dim == np.asarray(model.R)[0].size
+    teacher = build_teacher(model, emb, 5, {})
+    np.testing.assert_array_equal(teacher.w_star,
+                                  cell_rng(5, "w_star").uniform(0.0, 1.0, size=emb.dim))
+    with pytest.raises(InvalidParameterError, match="non-additive embedding"):
+        build_teacher(model, emb, 5, {"w_star": "rewards"})
+    # through the runner: algo_kwargs.embedding on a stationary model
+    if not _module_missing("ra-pbrl"):
+        cell = _cell("ra-pbrl", env_kwargs={**TABULAR, "stationary": True},
+                     algo_kwargs={"embedding": kind})
+        env, agent, kw = build_agent(cell)
+        assert not np.array_equal(kw["teacher"].w_star,
+                                  np.asarray(env.unwrapped.model.R)[0].ravel())
+
+
+@pytest.mark.parametrize("algo, key, value, where", [
+    ("pbop", "alpha", 0.9, "--risk cvar:<alpha>"),
+    ("icvar-rm", "alpha", 0.5, "--risk cvar:<alpha>"),
+    ("ra-pbrl", "seed", 5, "--seed"),
+    ("ra-ucb", "risk", "cvar:0.5", "--risk"),
+    ("ra-ucb", "seed", 1, "--seed"),
+])
+def test_algo_kwargs_cannot_override_what_the_cell_sets(algo, key, value, where):
+    """results.parquet records the cell's risk and seed: algo_kwargs must not change them."""
+    reason = _module_missing(algo)
+    if reason:
+        pytest.skip(reason)
+    cell = _cell(algo, algo_kwargs={**TINY.get(algo, {}), key: value})
+    with pytest.raises(ConfigError, match=rf"algo_kwargs\.{key} = .*cannot be given.*"
+                                          rf"{where.replace('<', '.').replace('>', '.')}"):
+        check_cells([cell])
+    with pytest.raises(InvalidParameterError, match=rf"algo_kwargs\.{key}"):
+        execute_cell(cell)  # run_cell's path (no check_cells) refuses too
+
+
+def test_deep_pbrl_objective_follows_the_risk_only():
+    if _module_missing("deep-pbrl"):
+        pytest.skip(_module_missing("deep-pbrl"))
+    cell = expand_grid(resolve_config({"algo": "deep-pbrl", "env": "riskrl/RiskyHalfCheetah-v0",
+                                       "risk": "cvar:0.1", "algo_kwargs": {"objective": "mean"}}
+                                      ))[0]
+    with pytest.raises(ConfigError, match=r"algo_kwargs\.objective = 'mean' cannot be given"):
+        check_cells([cell])
+
+
+def test_deep_pbrl_is_evaluated_on_the_horizon_it_trained_on():
+    """algo_kwargs.horizon = 20: DeepPbRL trains 20-step episodes, and the runner's
+    evaluation episodes are 20 steps too (not the env's default 1000)."""
+    if _module_missing("deep-pbrl"):
+        pytest.skip(_module_missing("deep-pbrl"))
+    pytest.importorskip("torch")
+    pytest.importorskip("mujoco")
+    import gymnasium
+
+    from riskrl.experiments.evaluation import evaluate_policy
+
+    small = {"horizon": 20, "n_trajectories": 4, "queries_per_iteration": 2, "reward_epochs": 2,
+             "n_envs": 1}
+    config = {"algo": "deep-pbrl", "env": "riskrl/RiskyHalfCheetah-v0", "risk": "cvar:0.5",
+              "seed": 1, "episodes": 1, "eval_episodes": 2, "save_agent": False,
+              "algo_kwargs": small}
+    cell = expand_grid(resolve_config(config))[0]
+    result = execute_cell(cell)
+    env, agent, _ = build_agent(cell)
+    agent.learn(1)
+    steps = []
+
+    def counted(obs, step):
+        steps.append(step)
+        return agent.act(obs, step)
+
+    seed = np.random.SeedSequence(1, spawn_key=(3,))
+    ref = gymnasium.make("riskrl/RiskyHalfCheetah-v0", horizon=20)
+    np.testing.assert_array_equal(result.eval_frame["return"].to_numpy(),
+                                  evaluate_policy(ref, counted, 2, seed=seed))
+    assert len(steps) == 40 and max(steps) == 19
+    assert env.unwrapped.horizon == 20  # the env the runner evaluates on
+    ref.close()
+    env.close()
+    # a conflicting env_kwargs.horizon is an error naming the fix, not a silent mismatch
+    bad = expand_grid(resolve_config({**config, "env_kwargs": {"horizon": 50}}))[0]
+    with pytest.raises(InvalidParameterError, match=r"env_kwargs.horizon = 50 .* horizon 20 .*"
+                                                    r"algo_kwargs.horizon = 50"):
+        build_agent(bad)

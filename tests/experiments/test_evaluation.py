@@ -157,3 +157,32 @@ def test_t_interval_matches_scipy():
     np.testing.assert_allclose(mean, x.mean(0))
     np.testing.assert_allclose(lo, ref_lo)
     np.testing.assert_allclose(hi, ref_hi)
+
+
+def test_trajectory_score_sees_every_observation_and_action():
+    """trajectory_score gets the reset observation and the 3 next ones, and the 3 actions;
+    its value replaces the return (the return is still summed from the same episode)."""
+    seen = []
+
+    def score(observations, actions):
+        seen.append((observations.tolist(), actions.tolist()))
+        return float(10 * observations.sum() + actions.sum())
+
+    act = lambda obs, step: step % 2  # noqa: E731
+    got = evaluate_policy(CoinEnv(), act, 3, seed=4, trajectory_score=score)
+    assert seen == [([0, 1, 2, 3], [0, 1, 0])] * 3
+    np.testing.assert_array_equal(got, [61.0] * 3)
+    # the plain return of the same episodes is unchanged by the option
+    plain = evaluate_policy(CoinEnv(), act, 3, seed=4)
+    assert not np.allclose(plain, got) and np.all((plain > 1) & (plain < 4))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"trajectory_score": 3}, "'trajectory_score' parameter of evaluate_policy must be a "
+                              "callable or None"),
+    ({"score": "wealth"}, "'score' parameter of evaluate_policy must be a callable"),
+    ({"score": lambda r, i: r, "trajectory_score": lambda s, a: 0.0}, "not both"),
+])
+def test_score_options_are_checked(kwargs, match):
+    with pytest.raises(InvalidParameterError, match=match):
+        evaluate_policy(CoinEnv(), lambda o, s: 0, 2, **kwargs)

@@ -226,3 +226,24 @@ def test_risk_label():
     assert common.risk_label("cvar:0.1") == "CVaR 0.1"
     assert common.risk_label("wang:0.8") == "Wang 0.8"
     assert common.risk_label("mean") == "mean"
+
+
+@pytest.mark.parametrize("change, exc, match", [
+    ({"n_episodes": 0}, InvalidParameterError, r"'config.n_episodes' parameter of "
+                                               r"reproduce\('ra-ucb-{n}'\) must be an int in "
+                                               r"\[1, inf\)\. Got 0"),
+    ({"n_eval": 10, "paper_eval": 20}, InvalidParameterError, r"'config.paper_eval' .* <= "
+                                                              r"n_eval\. Got 20"),
+    ({"risks": ("cvar:1.5",)}, InvalidParameterError, r"'config.risks' parameter"),
+    ({"risks": ()}, InvalidParameterError, r"'config.risks' .* at least one"),
+])
+def test_bad_config_refused_before_any_work(tmp_path, change, exc, match):
+    for module, name in ((nav, "navigation"), (fx, "forex")):
+        cfg = dataclasses.replace(module.QUICK, **change)
+        with pytest.raises(exc, match=match.replace("{n}", name)):
+            module.reproduce(tmp_path / "out", config=cfg, progress=False)
+    with pytest.raises(InvalidParameterTypeError, match=r"'config' parameter of "
+                                                        r"reproduce\('ra-ucb-forex'\) must be a "
+                                                        r"ForexConfig or None\. Got dict"):
+        fx.reproduce(tmp_path / "out", config={"n_episodes": 3}, progress=False)
+    assert not (tmp_path / "out").exists()

@@ -123,3 +123,38 @@ def test_halfcheetah_bad_seeds(tmp_path):
                                                     r"reproduce\('halfcheetah'\)"):
         fn(tmp_path / "out", quick=True, seeds=[-1], progress=False)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"alphas": []}, "InvalidParameterError",
+     r"'alphas' parameter of reproduce\('ra-pbrl-{o}'\) must be a non-empty sequence"),
+    ({"alphas": [1.5]}, "InvalidParameterError",
+     r"'alphas' parameter of reproduce\('ra-pbrl-{o}'\) must be a float in \(0, 1\]\. Got 1.5"),
+    ({"alphas": [0.1, 0.0]}, "InvalidParameterError", r"'alphas' .* Got 0.0"),
+    ({"alphas": [0.1, 0.1]}, "InvalidParameterError", r"'alphas' .* must not repeat"),
+    ({"alphas": 0.1}, "InvalidParameterTypeError",
+     r"'alphas' parameter of reproduce\('ra-pbrl-{o}'\) must be a non-empty sequence of "
+     r"floats in \(0, 1\] or None\. Got 0.1"),
+    ({"alphas": "0.1"}, "InvalidParameterTypeError", r"'alphas' parameter"),
+    ({"n_episodes": 0}, "InvalidParameterError",
+     r"'n_episodes' parameter of reproduce\('ra-pbrl-{o}'\) must be an int in \[1, inf\) or "
+     r"None\. Got 0"),
+    ({"n_episodes": 2.5}, "InvalidParameterError", r"'n_episodes' parameter"),
+    ({"scale": -1}, "InvalidParameterError",
+     r"'scale' parameter of reproduce\('ra-pbrl-{o}'\) must be a float in \[0, inf\)\. Got -1"),
+    ({"workers": 0}, "InvalidParameterError",
+     r"'workers' parameter of reproduce\('ra-pbrl-{o}'\) must be an int in \[1, inf\) or "
+     r"None\. Got 0"),
+    ({"plant_risky_action": "yes"}, "InvalidParameterError",
+     r"'plant_risky_action' parameter of reproduce\('ra-pbrl-{o}'\)"),
+])
+def test_ra_pbrl_bad_arguments_refused_before_any_work(tmp_path, kwargs, exc, match):
+    """Every argument is checked (naming it as the caller wrote it) before out_dir exists."""
+    from riskrl import errors
+    from riskrl.experiments.reproductions import ra_pbrl
+
+    for fn, objective in ((ra_pbrl.reproduce_static, "static"),
+                          (ra_pbrl.reproduce_nested, "nested")):
+        with pytest.raises(getattr(errors, exc), match=match.replace("{o}", objective)):
+            fn(tmp_path / "out", quick=True, progress=False, **kwargs)
+    assert not (tmp_path / "out").exists()

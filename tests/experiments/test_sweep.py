@@ -18,7 +18,7 @@ import pandas as pd
 import pytest
 
 from riskrl.experiments import _rundir
-from riskrl.experiments.algorithms import build_agent, build_env
+from riskrl.experiments.algorithms import build_agent, build_env, teacher_score
 from riskrl.experiments.config import expand_grid, resolve_config
 from riskrl.experiments.evaluation import evaluate_policy, summarize_returns
 from riskrl.experiments.report import evaluate_run, plot_run
@@ -189,10 +189,14 @@ def test_evaluate_round_trip(local_run):
         # retrain the same cell in-process: the loaded agent must act exactly like it
         env, agent, kwargs = build_agent(cell)
         agent.learn(cell["episodes"], **kwargs)
-        returns = evaluate_policy(env, agent.act, 30, seed=5)
+        # a preference-based agent is scored by its teacher's reward, as in training
+        teacher = kwargs.get("teacher")
+        score = None if teacher is None else teacher_score(teacher)
+        returns = evaluate_policy(env, agent.act, 30, seed=5, trajectory_score=score)
         expected = summarize_returns(returns)
         assert (row["algo"], row["risk"], row["seed"]) == (cell["algo"], cell["risk"],
                                                            cell["seed"])
+        assert row["reward"] == ("env" if teacher is None else "teacher")
         for key in ("mean", "std", "cvar_0.05", "cvar_0.1", "cvar_0.25", "min"):
             assert row[key] == pytest.approx(expected[key], abs=1e-12)
     paths = plot_run(out)
@@ -299,3 +303,67 @@ def test_force_rerun_drops_stale_evaluate_files(tmp_path, monkeypatch):
     assert "training returns, second half" in seen["title"]
     (returns,) = seen["hist"].values()
     np.testing.assert_array_equal(returns, frame[frame.episode >= 2]["return"].to_numpy())
+
+
+def test_force_onto_a_grid_with_a_new_axis_refills_the_axis_columns(tmp_path):
+    """--force from episodes = 3 to episodes = [3, 4]: the reused cell (stored without an
+    episodes column) must carry episodes = 3 in the merged table, not NaN; and back to one
+    value the column goes away again."""
+    from riskrl.experiments.report import cell_columns
+
+    out = tmp_path / "run"
+    first = run_sweep({**ONE, "episodes": 3}, out, quiet=True)
+    assert "episodes" not in first.columns
+    stored = {p: p.stat().st_mtime_ns for p in (out / "cells").glob("*[0-9a-f].parquet")}
+    both = run_sweep({**ONE, "episodes": [3, 4]}, out, quiet=True, force=True)
+    assert all(p.stat().st_mtime_ns == t for p, t in stored.items())  # reused, not rerun
+    assert both["episodes"].notna().all()
+    assert both.groupby("episodes").size().to_dict() == {3: 3, 4: 4}
+    pd.testing.assert_frame_equal(strip(both[both.episodes == 3]).drop(columns="episodes"),
+                                  strip(first))
+    assert pd.read_parquet(out / "results.parquet")["episodes"].tolist() == [3] * 3 + [4] * 4
+    # the per-cell summary (riskrl sweep's printout) keeps both cells
+    assert both.groupby(cell_columns(both)).ngroups == 2
+    # and the evaluation table too
+    ev = run_sweep({**ONE, "episodes": [3, 4], "eval_episodes": 2}, out, quiet=True,
+                   force=True)
+    evaluation = pd.read_parquet(out / "evaluation.parquet")
+    assert evaluation["episodes"].tolist() == [3, 3, 4, 4] and len(ev) == 7
+    back = run_sweep({**ONE, "episodes": 4, "eval_episodes": 2}, out, quiet=True, force=True)
+    assert "episodes" not in back.columns and len(back) == 4
+    assert "episodes" not in pd.read_parquet(out / "evaluation.parquet").columns
+
+
+def test_results_say_which_reward_the_returns_measure(local_run):
+    out, frame = local_run
+    expected = {STANDIN: "env", "ra-pbrl": "teacher"}
+    for algo, grp in frame.groupby("algo"):
+        assert set(grp["reward"]) == {expected[algo]}
+    ev = pd.read_parquet(out / "evaluation.parquet")
+    for algo, grp in ev.groupby("algo"):
+        assert set(grp["reward"]) == {expected[algo]}
+
+
+@pytest.mark.skipif("ra-pbrl" not in ALGOS, reason="RA-PbRL is not written yet")
+def test_stale_pbrl_evaluation_is_redone(tmp_path):
+    """A PbRL cell evaluated before evaluations were scored by the teacher's reward (its
+    stored evaluation has no reward column) is redone; an env-reward cell is kept."""
+    out = tmp_path / "run"
+    config = {**CONFIG, "seed": 0, "risk": "cvar:0.5", "episodes": 6, "eval_episodes": 4}
+    frame = run_sweep(config, out, workers=1, quiet=True)
+    ev = pd.read_parquet(out / "evaluation.parquet")
+    cells = {c["algo"]: c for c in expand_grid(resolve_config(config))}
+    for cell in cells.values():  # as the old runner wrote them: env returns, no column
+        path = out / "cells" / f"{cell['cell_id']}.eval.parquet"
+        old = pd.read_parquet(path).drop(columns="reward").assign(**{"return": -1.0})
+        _rundir.write_parquet(path, old)
+    assert _rundir.stale_evaluation(out, cells["ra-pbrl"])
+    assert not _rundir.stale_evaluation(out, cells[STANDIN])
+    again = run_sweep(config, out, workers=1, quiet=True)
+    pd.testing.assert_frame_equal(strip(again), strip(frame))
+    merged = pd.read_parquet(out / "evaluation.parquet")
+    redone = merged[merged.algo == "ra-pbrl"]
+    pd.testing.assert_frame_equal(redone.reset_index(drop=True),
+                                  ev[ev.algo == "ra-pbrl"].reset_index(drop=True))
+    kept = merged[merged.algo == STANDIN]  # not redone: labelled with what it measured
+    assert (kept["return"] == -1.0).all() and (kept["reward"] == "env").all()

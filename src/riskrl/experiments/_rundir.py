@@ -18,7 +18,12 @@ Every file is written atomically (temp file + rename), and a cell counts as fini
 when ``cells/<id>.parquet`` exists, so a process killed at any instant leaves either a
 finished cell or one that the next run redoes from scratch: no duplicate, no half cell.
 A cell finished without its agent (``save_agent = false``) is redone once a run asks for
-the agent (:func:`lacks_agent`).
+the agent (:func:`lacks_agent`), and so is a preference-based cell whose evaluation was
+written before evaluations were scored by the teacher's reward (:func:`stale_evaluation`).
+
+The merged tables are conformed to the current grid (:func:`merge`): a cell reused by
+``--force`` from a grid with other axes gets its axis columns (e.g. ``episodes``) from its
+config, and loses those that are no longer axes.
 """
 
 from __future__ import annotations
@@ -37,8 +42,9 @@ from typing import Any
 from riskrl._io import atomic_write_bytes, read_json, write_json, write_parquet
 from riskrl.errors import InvalidParameterError
 
-__all__ = ["RunDirConflict", "prepare_run_dir", "finished_cells", "lacks_agent", "write_cell",
-           "merge", "read_cells", "DEPENDENCIES", "EVALUATE_FILES"]
+__all__ = ["RunDirConflict", "prepare_run_dir", "finished_cells", "lacks_agent",
+           "stale_evaluation", "write_cell", "merge", "read_cells", "DEPENDENCIES",
+           "EVALUATE_FILES"]
 
 DEPENDENCIES = ("numpy", "scipy", "pandas", "pyarrow", "gymnasium", "gym-anytrading",
                 "matplotlib", "typer", "tqdm", "ray", "torch", "mujoco")
@@ -162,6 +168,41 @@ def lacks_agent(out: Path, cell: dict[str, Any]) -> bool:
     return not record.is_file() or not read_json(record).get("save_agent", True)
 
 
+def _reward_source(algo: str) -> str | None:
+    """What the returns of ``algo`` measure, or None if its class cannot be imported here."""
+    from riskrl.experiments.algorithms import reward_source
+
+    try:
+        return reward_source(algo)
+    except (ImportError, ValueError):
+        return None
+
+
+def stale_evaluation(out: Path, cell: dict[str, Any]) -> bool:
+    """Whether ``cell``'s stored evaluation predates the ``reward`` column while its agent
+    learns from a teacher: such an evaluation summed the env's rewards, not the teacher's
+    reward r(xi) that the cell trains and measures regret in, so the cell is redone."""
+    import pyarrow.parquet as pq
+
+    path = Path(out) / "cells" / f"{cell['cell_id']}.eval.parquet"
+    if not path.is_file() or "reward" in pq.read_schema(path).names:
+        return False
+    return _reward_source(cell["algo"]) == "teacher"
+
+
+def _conform(frame: Any, cell: dict[str, Any], columns: tuple[str, ...],
+             legacy_reward: str | None) -> Any:
+    """A stored cell table with the columns of the current grid: ``columns``, then the
+    cell's grid axes (values from its config), without axes of another grid."""
+    frame = frame.copy()
+    if "reward" not in frame.columns:  # written before the column existed
+        frame["reward"] = legacy_reward
+    axes = [a for a in cell.get("grid_axes", ()) if a not in columns]
+    for axis in axes:
+        frame[axis] = cell[axis]
+    return frame[[*(c for c in columns if c in frame.columns), *axes]]
+
+
 def write_cell(out: Path, cell: dict[str, Any], result: Any) -> None:
     """Write a finished cell: its config, agent and evaluation first, its table last."""
     out = Path(out)
@@ -190,8 +231,18 @@ def read_cells(out: Path) -> list[dict[str, Any]]:
 
 
 def merge(out: Path, cells: list[dict[str, Any]]) -> Any:
-    """Merge the finished cells among ``cells`` (grid order) into results/evaluation.parquet."""
+    """Merge the finished cells among ``cells`` (grid order) into results/evaluation.parquet.
+
+    Each cell's table is conformed to the grid of ``cells`` first: its grid-axis columns
+    (``cells[i]["grid_axes"]`` beyond algo, env, risk, seed: e.g. ``episodes``) are filled
+    from the cell's config and columns of axes the grid no longer has are dropped, so that a
+    cell reused by ``--force`` from another grid is neither NaN in an axis nor drops out of
+    a summary. A table from before the ``reward`` column gets it: the algorithm's reward
+    source for the training table, ``"env"`` for an evaluation (what it then measured).
+    """
     import pandas as pd
+
+    from riskrl.experiments.runner import EVAL_COLUMNS, RESULT_COLUMNS
 
     out = Path(out)
     done = finished_cells(out)
@@ -200,11 +251,12 @@ def merge(out: Path, cells: list[dict[str, Any]]) -> Any:
         cid = cell["cell_id"]
         if cid not in done:
             continue
-        frames.append(pd.read_parquet(out / "cells" / f"{cid}.parquet"))
+        table = pd.read_parquet(out / "cells" / f"{cid}.parquet")
+        legacy = _reward_source(cell["algo"]) if "reward" not in table.columns else None
+        frames.append(_conform(table, cell, RESULT_COLUMNS, legacy))
         ev = out / "cells" / f"{cid}.eval.parquet"
         if ev.is_file():
-            evals.append(pd.read_parquet(ev))
-    from riskrl.experiments.runner import RESULT_COLUMNS
+            evals.append(_conform(pd.read_parquet(ev), cell, EVAL_COLUMNS, "env"))
 
     frame = (pd.concat(frames, ignore_index=True) if frames
              else pd.DataFrame({c: [] for c in RESULT_COLUMNS}))

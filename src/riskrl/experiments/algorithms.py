@@ -13,10 +13,25 @@ tabular model) and the agent of one grid cell from its ``env``, ``env_kwargs``, 
 - an ``embedding`` parameter gets :func:`build_embedding` of ``algo_kwargs.embedding``
   (default: ``riskrl.preferences.visit_count_embedding(model)``);
 - ``seed`` gets the cell's seed;
+- an env-based agent with a ``horizon`` parameter (DeepPbRL, which sets its riskrl env's
+  ``horizon`` to its own) gets an env built with that horizon, so that the runner evaluates
+  the policy on the episode length it trained on;
 - if ``learn`` takes a ``teacher``, a ``riskrl.preferences.BradleyTerryTeacher`` is built
   (see :func:`build_teacher`) with the agent's embedding, and by default the agent's own
   ``temperature`` and ``link`` (a well-specified preference model); ``teacher_kwargs``
   override them.
+
+What the runner sets from the cell cannot also come from ``algo_kwargs`` (it is refused,
+see :data:`RESERVED_ALGO_KWARGS`): ``seed`` (the cell's seed), ``risk`` and the ``alpha``
+derived from it (the risk axis), and the ``objective`` of the algorithms whose objective
+follows the risk string; otherwise ``results.parquet`` would record a risk or seed that the
+agent did not use.
+
+What the ``return`` columns measure (:func:`reward_source`, column ``reward`` of the result
+tables): ``"teacher"`` for the agents that learn from a teacher's preferences (ra-pbrl,
+pbop, icvar-rlhf): the teacher's trajectory reward r(xi) = <w*, phi(xi)>, the reward their
+regret is measured in; ``"env"`` for the others: the sum of the env's rewards. With
+``w_star = "rewards"`` (see :func:`build_teacher`) the two coincide.
 
 Tabular models for ``riskrl/TabularMDP-v0`` come from ``env_kwargs``: ``model = "random"``
 (``random_mdp(S, A, H, rng, **rest)``, drawn from the cell seed so that every algorithm and
@@ -54,6 +69,12 @@ __all__ = [
     "check_cells",
     "risk_alpha",
     "cell_rng",
+    "agent_horizon",
+    "cell_teacher",
+    "reward_source",
+    "teacher_score",
+    "REWARD_SOURCES",
+    "RESERVED_ALGO_KWARGS",
 ]
 
 TABULAR_ENV = "riskrl/TabularMDP-v0"
@@ -74,6 +95,21 @@ EMBEDDINGS = {
 
 #: Stream indices under ``SeedSequence(seed)`` (see the module docstring).
 STREAMS = {"model": 0, "teacher": 1, "w_star": 2, "evaluation": 3}
+
+#: Values of the ``reward`` column: what a ``return`` measures (see the module docstring).
+REWARD_SOURCES = {
+    "teacher": "the simulated teacher's trajectory reward r(xi) = <w*, phi(xi)>",
+    "env": "the sum of the env's rewards",
+}
+
+#: ``algo_kwargs`` keys the runner sets itself from the cell -> where to give them instead.
+RESERVED_ALGO_KWARGS = {
+    "seed": "the cell's seed: use --seed / config key 'seed'",
+    "risk": "the cell's risk: use --risk / config key 'risk'",
+    "alpha": "the CVaR level of the cell's risk: use --risk cvar:<alpha> (or mean) / config "
+             "key 'risk'",
+    "objective": "the cell's risk ('mean' -> mean, 'cvar:a' -> cvar): use --risk",
+}
 
 
 @dataclass(frozen=True)
@@ -200,8 +236,20 @@ def _call_with_known(fn: Any, args: tuple, kwargs: dict[str, Any], what: str) ->
     return fn(*args, **kwargs)
 
 
-def build_env(env_id: str, env_kwargs: dict[str, Any] | None, seed: int) -> tuple[Any, Any]:
+def build_env(env_id: str, env_kwargs: dict[str, Any] | None, seed: int,
+              horizon: Any = None) -> tuple[Any, Any]:
     """Build the Gymnasium env of a cell, and its tabular model (or None).
+
+    Parameters
+    ----------
+    env_id : str
+    env_kwargs : dict or None
+    seed : int
+        The cell's seed (the tabular model is drawn from it).
+    horizon : int or None, default=None
+        The horizon of an agent that sets its env's (:func:`agent_horizon`): given to a
+        riskrl env that takes a ``horizon``. An ``env_kwargs.horizon`` that differs is an
+        error (the agent would train and be evaluated on another length than it says).
 
     Returns
     -------
@@ -221,7 +269,42 @@ def build_env(env_id: str, env_kwargs: dict[str, Any] | None, seed: int) -> tupl
         from riskrl.envs import ENV_IDS
 
         raise unknown_name("environment", env_id, ENV_IDS)
+    if horizon is not None and _env_takes_horizon(env_id):
+        if "horizon" in kwargs and kwargs["horizon"] != horizon:
+            raise InvalidParameterError(
+                f"env_kwargs.horizon = {kwargs['horizon']!r} but the agent runs {env_id!r} "
+                f"with its own horizon {horizon!r} (algo_kwargs.horizon or its default): give "
+                f"the episode length as algo_kwargs.horizon = {kwargs['horizon']!r} instead."
+            )
+        kwargs["horizon"] = horizon
     return gymnasium.make(env_id, **kwargs), None
+
+
+def _env_takes_horizon(env_id: str) -> bool:
+    """Whether ``env_id`` is a riskrl env whose constructor takes a ``horizon``."""
+    from riskrl.envs import ENV_IDS
+
+    if env_id not in ENV_IDS or env_id == TABULAR_ENV:
+        return False
+    module, _, cls = ENV_IDS[env_id].partition(":")
+    env_cls = getattr(importlib.import_module(module), cls)
+    return "horizon" in inspect.signature(env_cls.__init__).parameters
+
+
+def agent_horizon(cls: type, algo_kwargs: dict[str, Any] | None) -> Any:
+    """The episode length an env-based agent imposes on its env, or None.
+
+    That is the ``horizon`` argument (``algo_kwargs.horizon``, else its default) of an agent
+    class whose first parameter is the env (not ``model``) and that takes a ``horizon``:
+    DeepPbRL runs riskrl envs with ``horizon = self.horizon``.
+    """
+    params = inspect.signature(cls.__init__).parameters
+    names = [p for p in params if p != "self"]
+    if not names or names[0] == "model" or "horizon" not in params:
+        return None
+    default = params["horizon"].default
+    value = (algo_kwargs or {}).get("horizon", default)
+    return None if value is inspect.Parameter.empty else value
 
 
 def build_model(kwargs: dict[str, Any], seed: int) -> Any:
@@ -270,8 +353,20 @@ def build_embedding(model: Any, spec: Any) -> Any:
                             EMBEDDINGS[kind])
 
 
-def _reward_weights(model: Any, dim: int) -> np.ndarray | None:
-    """The model's rewards as visit-count weights, if their layout fits ``dim``."""
+def _reward_weights(model: Any, embedding: Any) -> np.ndarray | None:
+    """The model's rewards as weights of ``embedding``, if then <w, phi(xi)> is the return.
+
+    That needs an additive embedding (``is_additive``: visit counts, whose
+    <w, phi(xi)> = sum_h w[cell_h]) over (s, a) cells whose layout fits the rewards: per-step
+    counts (dim H*S*A) or, on a stationary model, counts over (s, a) (dim S*A). A
+    non-additive embedding (capped counts, the visited indicator) pays a cell once however
+    often it is visited: no weights make <w, phi> the model's return, so None.
+    """
+    if not getattr(embedding, "is_additive", False):
+        return None
+    if getattr(embedding, "over", "state_action") != "state_action":
+        return None
+    dim = int(embedding.dim)
     R = np.asarray(model.R, dtype=np.float64)  # (H, S, A); cell index s * A + a (+ h * S * A)
     if dim == R.size:
         return R.ravel()
@@ -287,11 +382,14 @@ def build_teacher(model: Any, embedding: Any, seed: int,
     ``teacher_kwargs`` go to ``BradleyTerryTeacher`` except ``w_star``, the true weights of
     r(xi) = <w_star, phi(xi)>:
 
-    - ``"rewards"``: the model's rewards, when the embedding's layout fits them (visit
-      counts of a stationary model, dim S*A, or per-step counts, dim H*S*A): then r(xi) is
-      the model's own return and the per-step planners' optima apply;
+    - ``"rewards"``: the model's rewards, when they make r(xi) the model's own return: an
+      additive embedding (``embedding.is_additive``, visit counts) over (s, a) cells whose
+      layout fits them (counts on a stationary model, dim S*A, or per-step counts, dim
+      H*S*A); then the per-step planners' optima apply. Otherwise an error;
     - ``"random"``: ``U[0, 1]^dim`` drawn from the cell seed (stream ``w_star``);
-    - ``"auto"`` (default): ``"rewards"`` where they fit, else ``"random"``;
+    - ``"auto"`` (default): ``"rewards"`` where they fit, else ``"random"`` (so a
+      non-stationary model with S*A counts, or any non-additive embedding such as
+      ``"visited_indicator"``, gets random weights unrelated to the model's rewards);
     - a list of ``dim`` floats.
     """
     from riskrl.preferences import BradleyTerryTeacher
@@ -299,14 +397,21 @@ def build_teacher(model: Any, embedding: Any, seed: int,
     kwargs = dict(teacher_kwargs or {})
     spec = kwargs.pop("w_star", "auto")
     dim = int(embedding.dim)
-    rewards = _reward_weights(model, dim)
+    rewards = _reward_weights(model, embedding)
     if isinstance(spec, str) and spec in ("rewards", "auto") and rewards is not None:
         w_star = rewards
     elif isinstance(spec, str) and spec == "rewards":
+        additive = bool(getattr(embedding, "is_additive", False))
+        why = (f"a non-additive embedding ({type(embedding).__name__}) pays a cell once "
+               "however often it is visited" if not additive else
+               f"this embedding has dim {dim} and the model is "
+               f"{'' if getattr(model, 'is_stationary', False) else 'not '}stationary")
         raise InvalidParameterError(
-            f"teacher_kwargs.w_star = 'rewards' needs an embedding whose cells match the "
-            f"model's rewards (stationary model with dim S*A, or per-step counts with dim "
-            f"H*S*A); this embedding has dim {dim}. Use w_star = 'random' or give the weights."
+            f"teacher_kwargs.w_star = 'rewards' needs an additive embedding whose cells match "
+            f"the model's rewards (visit counts over (s, a) of a stationary model, dim S*A, or "
+            f"per-step counts, dim H*S*A), so that r(xi) is the model's return; {why}. Use "
+            f"w_star = 'random', give the weights, or (random_mdp) set env_kwargs.stationary "
+            f"= true."
         )
     elif isinstance(spec, str) and spec in ("random", "auto"):
         w_star = cell_rng(seed, "w_star").uniform(0.0, 1.0, size=dim)
@@ -343,8 +448,10 @@ def build_agent(cell: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
     cls = load_agent_class(name)
     params = inspect.signature(cls.__init__).parameters
     names = [p for p in params if p != "self"]
-    env, model = build_env(cell["env"], cell.get("env_kwargs"), seed)
     kwargs = dict(cell.get("algo_kwargs") or {})
+    _check_reserved(name, cls, kwargs)
+    env, model = build_env(cell["env"], cell.get("env_kwargs"), seed,
+                           horizon=agent_horizon(cls, kwargs))
     first = names[0] if names else None
     if first == "model":
         if model is None:
@@ -369,29 +476,75 @@ def build_agent(cell: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
         kwargs["embedding"] = build_embedding(model, kwargs.get("embedding"))
     if "seed" in params:
         kwargs["seed"] = seed
-    agent = _call_with_known(cls, args, kwargs, f"algorithm {name!r} ({cls.__name__})")
-    learn_kwargs: dict[str, Any] = {}
-    learn_params = inspect.signature(agent.learn).parameters
-    if "teacher" in learn_params:
-        embedding = getattr(agent, "embedding", None)
-        if embedding is None:
-            embedding = build_embedding(model, None)
-        teacher_kwargs = dict(cell.get("teacher_kwargs") or {})
-        for key in ("temperature", "link"):  # well-specified by default: the agent's model
-            if key not in teacher_kwargs and isinstance(getattr(agent, key, None), str | float
-                                                        | int):
-                teacher_kwargs[key] = getattr(agent, key)
-        learn_kwargs["teacher"] = build_teacher(model, embedding, seed, teacher_kwargs)
+    try:
+        agent = _call_with_known(cls, args, kwargs, f"algorithm {name!r} ({cls.__name__})")
+        learn_kwargs: dict[str, Any] = {}
+        if "teacher" in inspect.signature(agent.learn).parameters:
+            learn_kwargs["teacher"] = cell_teacher(cell, agent, model)
+    except BaseException:
+        env.close()
+        raise
     return env, agent, learn_kwargs
+
+
+def _check_reserved(name: str, cls: type, kwargs: dict[str, Any]) -> None:
+    """Refuse ``algo_kwargs`` that would override what the runner sets from the cell."""
+    params = inspect.signature(cls.__init__).parameters
+    set_by_runner = {"seed": "seed" in params, "risk": "risk" in params,
+                     "alpha": "alpha" in params and "risk" not in params,
+                     "objective": get_algorithm(name).objective_from_risk}
+    for key, reserved in set_by_runner.items():
+        if reserved and key in kwargs:
+            raise InvalidParameterError(
+                f"algo_kwargs.{key} = {kwargs[key]!r} cannot be given to algorithm {name!r}: "
+                f"the runner sets {key!r} from {RESERVED_ALGO_KWARGS[key]}."
+            )
+
+
+def cell_teacher(cell: dict[str, Any], agent: Any, model: Any) -> Any:
+    """The simulated teacher of a cell whose agent learns from preferences.
+
+    Built from the cell's seed and ``teacher_kwargs`` with the agent's embedding (and by
+    default its ``temperature`` and ``link``): the same teacher, hence the same w*, for the
+    agent that learned and for the one loaded back by ``riskrl evaluate``.
+    """
+    embedding = getattr(agent, "embedding", None)
+    if embedding is None:
+        embedding = build_embedding(model, None)
+    teacher_kwargs = dict(cell.get("teacher_kwargs") or {})
+    for key in ("temperature", "link"):  # well-specified by default: the agent's model
+        if key not in teacher_kwargs and isinstance(getattr(agent, key, None), str | float
+                                                    | int):
+            teacher_kwargs[key] = getattr(agent, key)
+    return build_teacher(model, embedding, int(cell["seed"]), teacher_kwargs)
+
+
+def reward_source(algo: str) -> str:
+    """``"teacher"`` if algorithm ``algo`` learns from a teacher (its ``learn`` takes one),
+    else ``"env"``: what its ``return`` columns measure (:data:`REWARD_SOURCES`)."""
+    cls = load_agent_class(algo)
+    return "teacher" if "teacher" in inspect.signature(cls.learn).parameters else "env"
+
+
+def teacher_score(teacher: Any) -> Any:
+    """``trajectory_score`` for :func:`riskrl.experiments.evaluation.evaluate_policy` that
+    scores a tabular episode by the teacher's trajectory reward r(xi) = <w*, phi(xi)>."""
+    def score(states: np.ndarray, actions: np.ndarray) -> float:
+        return float(teacher.reward((np.asarray(states, dtype=np.int64),
+                                     np.asarray(actions, dtype=np.int64))))
+
+    return score
 
 
 def check_cells(cells: list[dict[str, Any]], source: str = "config") -> None:
     """Build (without learning) one agent per distinct setting of ``cells`` and validate it.
 
     Catches, before a sweep starts, what would otherwise fail in every worker: an agent
-    module that is not installed, an unknown or invalid ``algo_kwargs`` entry, an algorithm
-    run on an env it cannot use, a bad ``env_kwargs`` / ``teacher_kwargs``. Cells differing
-    only in ``seed`` or ``episodes`` are checked once.
+    module that is not installed, an unknown or invalid ``algo_kwargs`` entry, one the
+    runner sets itself (``seed``, ``risk``, ``alpha``, ``objective``:
+    :data:`RESERVED_ALGO_KWARGS`), an algorithm run on an env it cannot use, a bad
+    ``env_kwargs`` / ``teacher_kwargs``. Cells differing only in ``seed`` or ``episodes``
+    are checked once.
 
     Raises
     ------

@@ -51,6 +51,7 @@ def evaluate_policy(
     *,
     max_steps: int | None = None,
     score: Callable[[float, dict], float] | None = None,
+    trajectory_score: Callable[[np.ndarray, np.ndarray], float] | None = None,
 ) -> np.ndarray:
     """Run ``act`` for ``n_episodes`` independent episodes and return their returns.
 
@@ -76,11 +77,18 @@ def evaluate_policy(
     score : callable ``score(total_return, last_info) -> float`` or None, default=None
         What to report per episode instead of the return (e.g. the forex env's normalised
         terminal wealth ``lambda ret, info: info["wealth"]``).
+    trajectory_score : callable ``trajectory_score(observations, actions) -> float`` or None
+        What to report per episode instead of the return, from the whole trajectory:
+        ``observations`` is the array of the reset observation and every next one (shape
+        ``(n_steps + 1, ...)``), ``actions`` the array of the actions taken (shape
+        ``(n_steps, ...)``). E.g. a preference teacher's trajectory reward r(xi) =
+        <w*, phi(xi)> on a tabular env: ``lambda s, a: teacher.reward((s, a))``. Exclusive
+        with ``score``.
 
     Returns
     -------
     returns : ndarray of shape (n_episodes,), float64
-        The undiscounted return (or ``score``) of each episode.
+        The undiscounted return (or ``score``, or ``trajectory_score``) of each episode.
     """
     validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)], "evaluate_policy")
     validate_parameter("seed", seed, [Interval(Integral, 0, None),
@@ -93,20 +101,37 @@ def evaluate_policy(
             f"The 'act' parameter of evaluate_policy must be a callable act(observation, step)."
             f" Got {act!r} instead."
         )
+    for name, fn in (("score", score), ("trajectory_score", trajectory_score)):
+        if fn is not None and not callable(fn):
+            raise InvalidParameterError(
+                f"The {name!r} parameter of evaluate_policy must be a callable or None. Got "
+                f"{fn!r} instead.")
+    if score is not None and trajectory_score is not None:
+        raise InvalidParameterError(
+            "evaluate_policy takes either 'score' or 'trajectory_score', not both.")
     root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     seeds = root.generate_state(int(n_episodes), dtype=np.uint32)
     if max_steps is None:
         max_steps = getattr(getattr(env, "unwrapped", env), "horizon", None)
     out = np.empty(int(n_episodes), dtype=np.float64)
+    record = trajectory_score is not None
     for i, s in enumerate(seeds):
         obs, info = env.reset(seed=int(s))
         total, step, done = 0.0, 0, False
+        observations, actions = [obs], []
         while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs, step))
+            action = act(obs, step)
+            obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             step += 1
+            if record:
+                observations.append(obs)
+                actions.append(action)
             done = bool(terminated or truncated) or (max_steps is not None and step >= max_steps)
-        out[i] = total if score is None else float(score(total, info))
+        if record:
+            out[i] = float(trajectory_score(np.asarray(observations), np.asarray(actions)))
+        else:
+            out[i] = total if score is None else float(score(total, info))
     return out
 
 

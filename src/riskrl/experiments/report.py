@@ -126,10 +126,16 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     """Evaluate every saved agent of a run directory over ``n_episodes`` episodes.
 
     Each agent is loaded with ``Cls.load(run_dir/agents/<cell>, env_or_model)`` on a freshly
-    built env of its cell (same env_kwargs and seed, hence the same tabular model), and run
-    for ``n_episodes`` episodes seeded from ``SeedSequence(seed)``: the same episode seeds
-    for every agent (common random numbers), so differences between agents are not noise of
+    built env of its cell (same env_kwargs and seed, hence the same tabular model; the
+    agent's own ``horizon`` where it sets its env's, as in training), and run for
+    ``n_episodes`` episodes seeded from ``SeedSequence(seed)``: the same episode seeds for
+    every agent (common random numbers), so differences between agents are not noise of
     the evaluation seeds.
+
+    An episode is scored in the reward its agent was trained and measured in (column
+    ``reward``): an agent that learned from a teacher's preferences by the cell's teacher's
+    trajectory reward r(xi) = <w*, phi(xi)> (``"teacher"``; rebuilt from the cell's seed
+    and ``teacher_kwargs``, so the same w*), any other by the env's return (``"env"``).
 
     Parameters
     ----------
@@ -145,14 +151,22 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     Returns
     -------
     summary : pandas.DataFrame
-        One row per agent: algo, env, risk, seed, then ``summarize_returns``'s n, mean, std,
-        cvar_0.05, cvar_0.1, cvar_0.25, min, max.
+        One row per agent: algo, env, risk, seed (and any other grid axis, e.g. episodes),
+        reward, then ``summarize_returns``'s n, mean, std, cvar_0.05, cvar_0.1, cvar_0.25,
+        min, max.
     """
     import pandas as pd
 
     from riskrl._io import atomic_write_bytes, write_parquet
     from riskrl.experiments._rundir import read_cells
-    from riskrl.experiments.algorithms import build_env, load_agent_class
+    from riskrl.experiments.algorithms import (
+        agent_horizon,
+        build_env,
+        cell_teacher,
+        load_agent_class,
+        reward_source,
+        teacher_score,
+    )
     from riskrl.experiments.evaluation import evaluate_policy, summarize_returns
 
     validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)], "evaluate_run")
@@ -168,18 +182,24 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     rows, frames = [], []
     for cell in cells:
         cls = load_agent_class(cell["algo"])
-        env, model = build_env(cell["env"], cell.get("env_kwargs"), int(cell["seed"]))
+        env, model = build_env(cell["env"], cell.get("env_kwargs"), int(cell["seed"]),
+                               horizon=agent_horizon(cls, cell.get("algo_kwargs")))
         try:
             first = next(iter(p for p in _init_params(cls)), None)
             agent = cls.load(run_dir / "agents" / cell["cell_id"],
                              model if first == "model" else env)
-            returns = evaluate_policy(env, agent.act, n_episodes, seed=seed)
+            reward = reward_source(cell["algo"])
+            score = (teacher_score(cell_teacher(cell, agent, model)) if reward == "teacher"
+                     else None)
+            returns = evaluate_policy(env, agent.act, n_episodes, seed=seed,
+                                      trajectory_score=score)
         finally:
             env.close()
-        keys = {k: cell[k] for k in ("algo", "env", "risk", "seed")}
-        rows.append({**keys, **summarize_returns(returns)})
+        keys = {k: cell[k] for k in ("algo", "env", "risk", "seed", *cell.get("grid_axes", ()))}
+        rows.append({**keys, "reward": reward, **summarize_returns(returns)})
         frames.append(pd.DataFrame({**{k: [v] * n_episodes for k, v in keys.items()},
-                                    "eval_episode": np.arange(n_episodes), "return": returns}))
+                                    "eval_episode": np.arange(n_episodes), "return": returns,
+                                    "reward": [reward] * n_episodes}))
     summary = pd.DataFrame(rows)
     if write:
         write_parquet(run_dir / "evaluate.parquet", pd.concat(frames, ignore_index=True))

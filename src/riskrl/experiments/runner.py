@@ -19,10 +19,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RESULT_COLUMNS", "CellResult", "run_cell", "execute_cell"]
+__all__ = ["RESULT_COLUMNS", "EVAL_COLUMNS", "CellResult", "run_cell", "execute_cell"]
 
 #: Columns of ``results.parquet`` (extra grid axes such as ``episodes`` are appended).
-RESULT_COLUMNS = ("algo", "env", "risk", "seed", "episode", "return", "regret", "wall_time")
+#: ``reward`` says what ``return`` measures (``riskrl.experiments.algorithms.REWARD_SOURCES``):
+#: ``"teacher"``, the simulated teacher's r(xi) = <w*, phi(xi)> (the preference-based agents,
+#: whose regret is in that reward too), or ``"env"``, the sum of the env's rewards.
+RESULT_COLUMNS = ("algo", "env", "risk", "seed", "episode", "return", "reward", "regret",
+                  "wall_time")
+#: Columns of ``evaluation.parquet`` (and ``riskrl evaluate``'s ``evaluate.parquet``): the
+#: learned policy's ``return`` per evaluation episode, in the same reward as the training
+#: ``return`` of its cell (column ``reward``).
+EVAL_COLUMNS = ("algo", "env", "risk", "seed", "eval_episode", "return", "reward")
 
 
 @dataclass
@@ -34,8 +42,8 @@ class CellResult:
     frame : pandas.DataFrame
         Training table, columns :data:`RESULT_COLUMNS` (+ extra grid axes).
     eval_frame : pandas.DataFrame or None
-        Evaluation returns of the learned policy (``eval_episodes`` > 0): columns algo, env,
-        risk, seed, eval_episode, return.
+        Evaluation returns of the learned policy (``eval_episodes`` > 0): columns
+        :data:`EVAL_COLUMNS` (+ extra grid axes).
     agent_files : dict of str to bytes or None
         The files ``agent.save`` wrote, by relative path.
     seconds : float
@@ -58,7 +66,14 @@ def _labels(cell: dict[str, Any], n: int) -> dict[str, Any]:
     return out
 
 
-def _training_frame(cell: dict[str, Any], history: Any) -> Any:
+def _axes(cell: dict[str, Any], data: dict[str, Any], n: int) -> dict[str, Any]:
+    for axis in cell.get("grid_axes", ()):
+        if axis not in data:
+            data[axis] = np.full(n, cell[axis])
+    return data
+
+
+def _training_frame(cell: dict[str, Any], history: Any, reward: str) -> Any:
     import pandas as pd
 
     returns = np.asarray(history.returns, dtype=np.float64).ravel()
@@ -69,11 +84,9 @@ def _training_frame(cell: dict[str, Any], history: Any) -> Any:
     wall = np.full(n, np.nan) if wall is None else np.asarray(wall, np.float64).ravel()
     data = _labels(cell, n)
     data.update({"episode": np.arange(n, dtype=np.int64), "return": returns,
-                 "regret": regret, "wall_time": wall})
-    for axis in cell.get("grid_axes", ()):
-        if axis not in data:
-            data[axis] = np.full(n, cell[axis])
-    return pd.DataFrame(data)
+                 "reward": np.full(n, reward, dtype=object), "regret": regret,
+                 "wall_time": wall})
+    return pd.DataFrame(_axes(cell, data, n))
 
 
 def _learn(agent: Any, cell: dict[str, Any], learn_kwargs: dict[str, Any],
@@ -108,28 +121,38 @@ def execute_cell(cell: dict[str, Any], progress: bool = False) -> CellResult:
     Returns
     -------
     CellResult
+
+    Notes
+    -----
+    An agent that learns from a teacher's preferences (``learn(..., teacher)``) is trained,
+    and its regret measured, in the teacher's trajectory reward r(xi) = <w*, phi(xi)>, which
+    is not the env's reward unless ``w_star = "rewards"``: its evaluation episodes are scored
+    by that same teacher reward (``reward = "teacher"``), the others by the env's return
+    (``reward = "env"``). The evaluation env is the training env (an agent's own ``horizon``
+    included, see :func:`riskrl.experiments.algorithms.build_agent`).
     """
     import pandas as pd
 
-    from riskrl.experiments.algorithms import STREAMS, build_agent
+    from riskrl.experiments.algorithms import STREAMS, build_agent, teacher_score
     from riskrl.experiments.evaluation import evaluate_policy
 
     start = time.perf_counter()
     env, agent, learn_kwargs = build_agent(cell)
     try:
+        teacher = learn_kwargs.get("teacher")
+        reward = "env" if teacher is None else "teacher"
         history = _learn(agent, cell, learn_kwargs, progress)
-        frame = _training_frame(cell, history)
+        frame = _training_frame(cell, history, reward)
         eval_frame = None
         n_eval = int(cell.get("eval_episodes", 0))
         if n_eval > 0:
             seed = np.random.SeedSequence(int(cell["seed"]), spawn_key=(STREAMS["evaluation"],))
-            returns = evaluate_policy(env, agent.act, n_eval, seed=seed)
+            score = None if teacher is None else teacher_score(teacher)
+            returns = evaluate_policy(env, agent.act, n_eval, seed=seed, trajectory_score=score)
             data = _labels(cell, n_eval)
-            data.update({"eval_episode": np.arange(n_eval, dtype=np.int64), "return": returns})
-            for axis in cell.get("grid_axes", ()):
-                if axis not in data:
-                    data[axis] = np.full(n_eval, cell[axis])
-            eval_frame = pd.DataFrame(data)
+            data.update({"eval_episode": np.arange(n_eval, dtype=np.int64), "return": returns,
+                         "reward": np.full(n_eval, reward, dtype=object)})
+            eval_frame = pd.DataFrame(_axes(cell, data, n_eval))
         files = _agent_files(agent) if cell.get("save_agent", True) else None
     finally:
         env.close()
@@ -156,7 +179,9 @@ def run_cell(config: dict[str, Any], *, progress: bool = False,
     -------
     frame : pandas.DataFrame
         One row per training episode, columns ``algo, env, risk, seed, episode, return,
-        regret, wall_time``; ``regret`` is NaN where the optimum is unknown, ``wall_time`` is
+        reward, regret, wall_time``; ``reward`` says what ``return`` measures (``"teacher"``:
+        the teacher's r(xi) = <w*, phi(xi)>, for the preference-based agents; ``"env"``: the
+        env's return); ``regret`` is NaN where the optimum is unknown, ``wall_time`` is
         seconds since ``learn`` started (the only column that differs between reruns).
     """
     from riskrl.experiments.config import ConfigError, expand_grid, resolve_config

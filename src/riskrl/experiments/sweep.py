@@ -191,7 +191,8 @@ def run_sweep(
         Retries of a cell whose worker process died.
     force : bool, default=False
         Accept a config different from the one already in ``out_dir`` (cells of the new grid
-        that are already finished are reused; cells not in the new grid are ignored).
+        that are already finished are reused, their grid-axis columns refilled from their
+        configs; cells not in the new grid are ignored).
     quiet : bool, default=False
         No progress bars.
     start_method : {"spawn", "forkserver"}, default="spawn"
@@ -200,7 +201,9 @@ def run_sweep(
     Returns
     -------
     results : pandas.DataFrame
-        One row per episode and cell, grid order (``results.parquet``).
+        One row per episode and cell, grid order (``results.parquet``); its ``reward``
+        column says what each ``return`` measures (``"teacher"`` or ``"env"``, see
+        :data:`riskrl.experiments.runner.RESULT_COLUMNS`).
 
     Raises
     ------
@@ -228,7 +231,8 @@ def run_sweep(
     cells = expand_grid(resolved)
     out = Path(out_dir)
     done = _rundir.finished_cells(out)
-    todo = [c for c in cells if c["cell_id"] not in done or _rundir.lacks_agent(out, c)]
+    todo = [c for c in cells if c["cell_id"] not in done or _rundir.lacks_agent(out, c)
+            or _rundir.stale_evaluation(out, c)]
     check_cells(todo, source=str(config) if not isinstance(config, dict) else "config")
     with ExitStack() as stack:
         # Ray first: a cluster that cannot be reached leaves no run directory behind

@@ -6,7 +6,8 @@
   per-run statistic (the cells print as ``m [lo, hi]`` with
   :func:`riskrl.experiments.evaluation.format_table`).
 - :func:`train_kernel_agent`: RA-UCB or KOVI built from a reproduction's config and trained.
-- :func:`check_seeds`, :func:`risk_label`, :func:`new_figure`, :func:`save_figure`.
+- :func:`check_seeds`, :func:`check_config`, :func:`risk_label`, :func:`new_figure`,
+  :func:`save_figure`.
 
 References
 ----------
@@ -33,7 +34,8 @@ from riskrl._validation import Interval, validate_parameter
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["RandomStarts", "tail_stats", "aggregate_runs", "train_kernel_agent",
-           "check_seeds", "risk_label", "new_figure", "save_figure", "TAIL_ALPHA"]
+           "check_seeds", "check_config", "risk_label", "new_figure", "save_figure",
+           "TAIL_ALPHA"]
 
 #: Tail fraction of the CVaR column of every table (the papers' "lower tail").
 TAIL_ALPHA = 0.1
@@ -209,6 +211,43 @@ def check_seeds(seeds: Any, default: Sequence[int], owner: str) -> list[int]:
         raise InvalidParameterError(
             f"The 'seeds' parameter of {owner} must not repeat a seed. Got {seeds!r} instead.")
     return [int(s) for s in out]
+
+
+#: Integer budget fields of the reproductions' configs that must be >= 1 (those present).
+_POSITIVE_FIELDS = ("n_episodes", "n_samples", "n_landmarks", "n_eval", "paper_eval",
+                    "n_eval_train", "n_angles", "n_route_paths")
+
+
+def check_config(cfg: Any, config_cls: type, owner: str) -> None:
+    """Check a reproduction's ``config`` before anything is written: its type, its integer
+    budgets (>= 1, ``paper_eval <= n_eval``) and its risk strings."""
+    import dataclasses
+
+    from riskrl.risk import risk_measure
+
+    if not isinstance(cfg, config_cls):
+        raise InvalidParameterTypeError(
+            f"The 'config' parameter of {owner} must be a {config_cls.__name__} or None. Got "
+            f"{type(cfg).__name__} instead.")
+    names = {f.name for f in dataclasses.fields(cfg)}
+    for name in _POSITIVE_FIELDS:
+        if name in names:
+            validate_parameter(f"config.{name}", getattr(cfg, name),
+                               [Interval(Integral, 1, None)], owner)
+    if cfg.paper_eval > cfg.n_eval:
+        raise InvalidParameterError(
+            f"The 'config.paper_eval' parameter of {owner} is a prefix of the n_eval = "
+            f"{cfg.n_eval} evaluation episodes: it must be <= n_eval. Got {cfg.paper_eval}.")
+    risks = [*cfg.risks, *getattr(cfg, "extra_risks", ())]
+    if not cfg.risks:
+        raise InvalidParameterError(
+            f"The 'config.risks' parameter of {owner} must list at least one risk string.")
+    for risk in risks:
+        try:
+            risk_measure(risk)
+        except (ValueError, TypeError) as exc:
+            raise InvalidParameterError(
+                f"The 'config.risks' parameter of {owner}: {exc}") from None
 
 
 def risk_label(spec: str) -> str:

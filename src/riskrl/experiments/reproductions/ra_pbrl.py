@@ -57,6 +57,45 @@ def _check_embedding(embedding: str, owner: str) -> None:
     validate_parameter("embedding", embedding, [StrOptions(set(EMBEDDINGS))], owner)
 
 
+def _check_alphas(alphas: Any, owner: str) -> tuple[float, ...]:
+    """``alphas`` as a tuple of distinct floats in (0, 1] (:data:`ALPHAS` for None)."""
+    from numbers import Real
+
+    from riskrl._validation import Interval, validate_parameter
+    from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+
+    if alphas is None:
+        return ALPHAS
+    if isinstance(alphas, str | bytes) or not hasattr(alphas, "__iter__"):
+        raise InvalidParameterTypeError(
+            f"The 'alphas' parameter of {owner} must be a non-empty sequence of floats in "
+            f"(0, 1] or None. Got {alphas!r} instead.")
+    values = list(alphas)
+    if not values:
+        raise InvalidParameterError(
+            f"The 'alphas' parameter of {owner} must be a non-empty sequence of floats in "
+            f"(0, 1] or None. Got {alphas!r} instead.")
+    for a in values:
+        validate_parameter("alphas", a, [Interval(Real, 0, 1, closed="right")], owner)
+    if len(set(map(float, values))) != len(values):
+        raise InvalidParameterError(
+            f"The 'alphas' parameter of {owner} must not repeat a level. Got {alphas!r} instead.")
+    return tuple(float(a) for a in values)
+
+
+def _check_arguments(owner: str, n_episodes: Any, scale: Any, plant_risky_action: Any,
+                     workers: Any) -> None:
+    from numbers import Integral, Real
+
+    from riskrl._validation import InstanceOf, Interval, NoneOk, validate_parameter
+
+    validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None), NoneOk], owner)
+    validate_parameter("scale", scale, [Interval(Real, 0, None, closed="left")], owner)
+    validate_parameter("plant_risky_action", plant_risky_action,
+                       [InstanceOf((bool, np.bool_))], owner)
+    validate_parameter("workers", workers, [Interval(Integral, 1, None), NoneOk], owner)
+
+
 def _setting(seed: int, plant_risky_action: bool, embedding: str):
     from riskrl.envs.tabular import random_mdp
     from riskrl.preferences import visit_count_embedding, visited_indicator_embedding
@@ -162,15 +201,17 @@ def _reproduce(objective: str, out_dir: Any, quick: bool, seeds: Any, progress: 
     from riskrl.experiments.reproductions._ra_ucb_common import check_seeds
 
     owner = f"reproduce('ra-pbrl-{objective}')"
+    # every argument is checked before the output folder is created
     seeds = check_seeds(seeds, range(2 if quick else 50), owner)
     _check_embedding(embedding, owner)
+    alphas = _check_alphas(alphas, owner)
+    _check_arguments(owner, n_episodes, scale, plant_risky_action, workers)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    alphas = tuple(alphas) if alphas is not None else ALPHAS
     K = int(n_episodes) if n_episodes is not None else (150 if quick else 1000)
     jobs = [(objective, a, algo, s, K, scale, plant_risky_action, embedding)
             for a in alphas for s in seeds for algo in ALGORITHMS]
-    workers = workers or min(2, os.cpu_count() or 1)
+    workers = int(workers) if workers is not None else min(2, os.cpu_count() or 1)
     records: list[dict] = []
     bar = None
     if progress:
@@ -234,17 +275,19 @@ _DOC_ARGS = """
         Overrides the seeds.
     progress : bool, default=True
         A progress bar over runs.
-    alphas : sequence of float or None, default=None
+    alphas : non-empty sequence of distinct floats in (0, 1] or None, default=None
         Overrides (0.05, 0.1, 0.2, 0.4).
-    n_episodes : int or None, default=None
+    n_episodes : int >= 1 or None, default=None
         Overrides K.
-    scale : float, default=0.1
+    scale : float >= 0, default=0.1
         Multiplier of both confidence radii, the same for the three learners.
     plant_risky_action : bool, default=False
         ``random_mdp(..., plant_risky_action=True)``: models where the optima differ.
     embedding : {"counts", "indicator"}, default="counts"
-    workers : int or None, default=None
+    workers : int >= 1 or None, default=None
         Worker processes (default min(2, CPUs); 1 runs in-process).
+
+    Every argument is checked before ``out_dir`` is created.
 
     Returns
     -------

@@ -42,6 +42,7 @@ import numpy as np
 from riskrl.experiments.reproductions._ra_ucb_common import (
     TAIL_ALPHA,
     aggregate_runs,
+    check_config,
     check_seeds,
     new_figure,
     risk_label,
@@ -201,6 +202,7 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     from riskrl.experiments.reproductions import save_outputs
 
     cfg = config if config is not None else (QUICK if quick else FULL)
+    check_config(cfg, ForexConfig, "reproduce('ra-ucb-forex')")  # before anything is written
     seed_list = check_seeds(seeds, cfg.seeds, "reproduce('ra-ucb-forex')")
     cfg = dataclasses.replace(cfg, seeds=tuple(seed_list))
     out = Path(out_dir)

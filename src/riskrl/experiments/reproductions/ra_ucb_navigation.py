@@ -48,6 +48,7 @@ from riskrl.experiments.reproductions._ra_ucb_common import (
     TAIL_ALPHA,
     RandomStarts,
     aggregate_runs,
+    check_config,
     check_seeds,
     new_figure,
     risk_label,
@@ -356,6 +357,7 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     from riskrl.planning.grid import GridPlanner, nested_policy_value
 
     cfg = config if config is not None else (QUICK if quick else FULL)
+    check_config(cfg, NavigationConfig, "reproduce('ra-ucb-navigation')")  # before anything is written
     seed_list = check_seeds(seeds, cfg.seeds, "reproduce('ra-ucb-navigation')")
     cfg = dataclasses.replace(cfg, seeds=tuple(seed_list))
     out = Path(out_dir)
