@@ -83,11 +83,19 @@ def test_weak_simulator_shapes_and_episode_untouched(env_id):
     assert terminated.dtype == bool
     r_min, r_max = base.reward_bounds
     assert rewards.min() >= r_min - 1e-12 and rewards.max() <= r_max + 1e-12
-    # The running episode continues exactly as if the simulator had not been called.
+    # The running episode continues exactly as if the simulator had not been called: the
+    # episode's generator is not touched (this also covers Forex, whose step is a replay)
+    # and the next step gives the same observation, reward, flags and info.
     env.reset(seed=5)
-    ref = env.step(1)[0]
+    ref = env.step(1)
     env.reset(seed=5)
-    base.sample_transitions(snapshot[None].repeat(3, 0), actions, 7, np.random.default_rng(1), step=0)
-    np.testing.assert_array_equal(np.asarray(env.step(1)[0]), np.asarray(ref))
-    del states
+    before = base.np_random.bit_generator.state
+    base.sample_transitions(states, actions, 7, np.random.default_rng(1), step=0)
+    assert base.np_random.bit_generator.state == before
+    got = env.step(1)
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(ref[0]))
+    assert got[1:4] == ref[1:4]
+    assert got[4].keys() == ref[4].keys()
+    for key, value in ref[4].items():
+        np.testing.assert_array_equal(np.asarray(got[4][key]), np.asarray(value))
     env.close()

@@ -176,3 +176,20 @@ def test_mildly_convex_distortion_is_not_coherent():
     assert convex(np.array([0.0, 1.0])) > 0.5  # above the mean: not risk averse
     assert Distortion(lambda u: u + 4e-4 * u * (1 - u)).is_coherent  # concave
     assert Distortion(lambda u: u).is_coherent and WangTransform(1e-6).is_coherent
+
+
+def test_measures_are_immutable_after_construction():
+    """A value object: setting alpha afterwards used to skip validation (alpha = 2 was kept)
+    and change the hash of a measure already used as a key."""
+    rho = CVaR(0.1)
+    with pytest.raises(AttributeError, match=r"CVaR is immutable: its 'alpha' cannot be set .* CVaR\(alpha=2\.0\)"):
+        rho.alpha = 2.0
+    assert rho.alpha == 0.1 and rho == CVaR(0.1) and hash(rho) == hash(CVaR(0.1))
+    with pytest.raises(AttributeError, match=r"immutable"):
+        WangTransform(0.5).lam = -1.0
+    with pytest.raises(AttributeError, match=r"immutable"):
+        Distortion(lambda u: u).g = None
+    import copy
+    import pickle
+
+    assert copy.deepcopy(rho) == rho and pickle.loads(pickle.dumps(EVaR(0.2))) == EVaR(0.2)

@@ -191,6 +191,7 @@ class RiskMeasure:
 
     def _validate(self) -> None:
         validate_params(self)
+        object.__setattr__(self, "_frozen", True)  # parameters are fixed from here on
 
     def _owner(self) -> str:
         """``repr(self)`` for error messages, cached: it is needed on every call (hot path)."""
@@ -201,6 +202,13 @@ class RiskMeasure:
         return owner
 
     def __setattr__(self, name: str, value: Any) -> None:
+        if self.__dict__.get("_frozen") and name in _init_parameter_names(type(self)):
+            # a value object (equal parameters, equal hash): a changed alpha would also skip
+            # the validation of __init__
+            raise AttributeError(
+                f"{type(self).__name__} is immutable: its {name!r} cannot be set after "
+                f"construction. Build a new measure instead, e.g. "
+                f"{type(self).__name__}({name}={value!r}).")
         self.__dict__.pop("_owner_repr", None)
         object.__setattr__(self, name, value)
 
