@@ -6,17 +6,20 @@ take a predictable time."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+import riskrl
 from riskrl.experiments import _rundir
 from riskrl.experiments.algorithms import build_agent, build_env, teacher_score
 from riskrl.experiments.config import expand_grid, resolve_config
@@ -367,3 +370,23 @@ def test_stale_pbrl_evaluation_is_redone(tmp_path):
                                   ev[ev.algo == "ra-pbrl"].reset_index(drop=True))
     kept = merged[merged.algo == STANDIN]  # not redone: labelled with what it measured
     assert (kept["return"] == -1.0).all() and (kept["reward"] == "env").all()
+
+
+def test_resume_with_other_code_warns_and_keeps_the_history(tmp_path):
+    """Cells are keyed by their config, not by the code: resuming after an upgrade reuses
+    them, which used to be silent (and meta.json forgot the code that computed them)."""
+    cfg = {**CONFIG, "algo": STANDIN, "risk": "cvar:0.1", "seed": 0, "eval_episodes": 0}
+    out = tmp_path / "run"
+    frame = run_sweep(cfg, out, workers=1, quiet=True)
+    meta = json.loads((out / "meta.json").read_text())
+    assert [set(h) for h in meta["code_history"]] == [{"riskrl_version", "git_revision", "since"}]
+    meta["code_history"][0]["riskrl_version"] = "0.0.1"  # as if an older riskrl ran it
+    (out / "meta.json").write_text(json.dumps(meta))
+    with pytest.warns(RuntimeWarning, match=r"computed by riskrl 0\.0\.1 .* Finished cells are reused"):
+        again = run_sweep(cfg, out, workers=1, quiet=True)
+    pd.testing.assert_frame_equal(strip(again), strip(frame))
+    history = json.loads((out / "meta.json").read_text())["code_history"]
+    assert [h["riskrl_version"] for h in history] == ["0.0.1", riskrl.__version__]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same code again: silent
+        run_sweep(cfg, out, workers=1, quiet=True)

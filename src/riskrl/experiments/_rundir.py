@@ -4,7 +4,9 @@
 
     run_dir/
       config.toml            the resolved config (grid keys as lists, seeds resolved)
-      meta.json              riskrl + dependency versions, git revision, python, platform
+      meta.json              riskrl + dependency versions, git revision, python, platform;
+                             code_history: each riskrl version / git revision that ran
+                             here (resuming with other code warns: its cells are reused)
       cells/<id>.json        one cell's resolved config       (written first)
       cells/<id>.eval.parquet  its evaluation returns, if any
       agents/<id>/...        its saved agent, if any
@@ -35,6 +37,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import warnings
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -129,14 +132,30 @@ def prepare_run_dir(out: Path, config: dict[str, Any], *, force: bool,
         for name in EVALUATE_FILES:
             (out / name).unlink(missing_ok=True)
     meta_path = out / "meta.json"
-    created = read_json(meta_path).get("created") if meta_path.is_file() else None
+    old_meta = read_json(meta_path) if meta_path.is_file() else {}
+    created = old_meta.get("created")
     now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    revision = _git_revision()
+    code = {"riskrl_version": riskrl.__version__, "git_revision": revision["git_revision"]}
+    history = list(old_meta.get("code_history", []))
+    if old_meta and not history:  # a run directory of before the history was kept
+        history = [{k: old_meta.get(k) for k in code} | {"since": created}]
+    if not history or {k: history[-1].get(k) for k in code} != code:
+        if history and finished_cells(out):  # cells of other code are reused, not redone
+            warnings.warn(
+                f"Run directory {str(out)!r} holds cells computed by riskrl "
+                f"{history[-1].get('riskrl_version')} (git {history[-1].get('git_revision')}); "
+                f"this is {code['riskrl_version']} (git {code['git_revision']}). Finished cells "
+                "are reused as they are; use another --out to recompute them "
+                "(meta.json's code_history lists the versions).", RuntimeWarning, stacklevel=2)
+        history.append(code | {"since": now})
     meta = {
         "riskrl_version": riskrl.__version__,
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "versions": _versions(),
-        **_git_revision(),
+        **revision,
+        "code_history": history,
         "created": created or now,
         "last_run": now,
         "command": sys.argv,

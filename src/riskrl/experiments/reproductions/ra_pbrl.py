@@ -270,7 +270,8 @@ _DOC_ARGS = """
     out_dir : path-like
         Folder for the PNGs, ``results.parquet`` and ``table.md`` / ``table.csv``.
     quick : bool, default=False
-        2 seeds and 150 episodes (CI size, well under 30 s); otherwise 50 seeds, K = 1000.
+        2 seeds and 150 episodes (CI size: about 30 s here with two workers); otherwise 50
+        seeds, K = 1000.
     seeds : list of int or None, default=None
         Overrides the seeds.
     progress : bool, default=True
