@@ -440,3 +440,18 @@ def test_env_instance_kwargs_survive_save_and_load(tmp_path):
     np.testing.assert_array_equal(loaded.evaluate(2)["return"], agent.evaluate(2)["return"])
     with pytest.raises(InvalidParameterError, match="has no spec"):
         DeepPbRL(env_id=RiskyHalfCheetahEnv(horizon=20), **TINY).learn(1)
+
+
+def test_action_box_other_than_unit_is_refused():
+    """The policy acts in [-1, 1]^d (clipped): an env with another box (Pendulum's [-2, 2])
+    used to get actions that used half its range, or left it (Humanoid's [-0.4, 0.4])."""
+    with pytest.raises(InvalidParameterError, match=r"acts in the box \[-1, 1\]\^d; 'Pendulum-v1' has"):
+        DeepPbRL(env_id="Pendulum-v1", seed=0, **TINY).learn(1)
+
+
+@pytest.mark.parametrize("seed", [1.5, True, -1, "3"])
+def test_evaluate_seed_is_validated(seed):
+    agent = DeepPbRL(seed=0, **TINY)
+    agent.learn(1)
+    with pytest.raises((InvalidParameterError, TypeError), match=r"'seed' parameter of DeepPbRL.evaluate"):
+        agent.evaluate(2, seed=seed)

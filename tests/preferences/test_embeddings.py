@@ -113,3 +113,40 @@ def test_spec_round_trip_and_hashable():
     for emb in (visit_count_embedding(MODEL, per_step=True), capped_visit_embedding(MODEL, 3)):
         again = embedding_from_spec(emb.spec())
         assert again == emb and hash(again) == hash(emb)
+
+
+@pytest.mark.parametrize("states", [STATES + 0.7, np.r_[0, np.nan, 2, 1, 0], STATES.astype(bool)])
+def test_batch_refuses_non_int_trajectories(states):
+    """batch used to truncate floats (0.7 counted as state 0) and count NaN as cell 0."""
+    actions = ACTIONS.astype(bool) if states.dtype == bool else ACTIONS
+    with pytest.raises(InvalidParameterTypeError, match=r"batch needs int states and actions"):
+        visit_count_embedding(MODEL).batch(states[None], actions[None])
+
+
+@pytest.mark.parametrize(("spec", "match"), [
+    ({"over": "bogus"}, r"'over' parameter of VisitCountEmbedding"),
+    ({"n_states": -3}, r"'n_states' parameter of VisitCountEmbedding"),
+    ({"per_step": "yes"}, r"'per_step' parameter of VisitCountEmbedding must be a bool"),
+    ({"kind": "CappedVisitEmbedding", "cap": 0}, r"'cap' parameter of CappedVisitEmbedding"),
+    ({"colour": 1}, r"unknown keys \['colour'\]"),
+])
+def test_spec_from_a_corrupt_file_is_refused(spec, match):
+    """embedding_from_spec (agents' load) built whatever params.json said: over="bogus" read
+    as state_action, dim -6 for n_states=-3, phi = 0 for cap = 0."""
+    base = {"kind": "VisitCountEmbedding", "n_states": 3, "n_actions": 2, "horizon": 4}
+    with pytest.raises((InvalidParameterError, InvalidParameterTypeError), match=match):
+        embedding_from_spec({**base, **spec})
+
+
+def test_capped_counts_that_cannot_reach_the_cap_are_additive():
+    rng = np.random.default_rng(0)
+    S = rng.integers(0, 3, size=(200, 5))
+    A = rng.integers(0, 2, size=(200, 4))
+    counts = visit_count_embedding(MODEL)
+    for emb in (capped_visit_embedding(MODEL, cap=4), capped_visit_embedding(MODEL, per_step=True)):
+        assert emb.is_additive
+        plain = visit_count_embedding(MODEL, per_step=emb.per_step)
+        np.testing.assert_array_equal(emb.batch(S, A), plain.batch(S, A))
+    for emb in (capped_visit_embedding(MODEL, cap=3), visited_indicator_embedding(MODEL)):
+        assert not emb.is_additive
+        assert (emb.batch(S, A) != counts.batch(S, A)).any()

@@ -86,3 +86,16 @@ def test_bad_feature_shapes():
     with pytest.raises(InvalidParameterError, match="'phi2'.*finite"):
         teacher.prefer_features(np.ones((3, 4)), np.array([[0.0, 1.0, np.nan, 0.0]] * 3))
     assert teacher.n_queries_ == 0  # nothing was answered
+
+
+def test_w_star_is_a_copy():
+    """The teacher kept the caller's array: changing it afterwards changed the answers (and
+    bypassed the finiteness check)."""
+    w = np.ones(EMB.dim)
+    teacher = BradleyTerryTeacher(w, EMB, rng=0)
+    w[:] = np.nan
+    np.testing.assert_array_equal(teacher.w_star, np.ones(EMB.dim))
+    with pytest.raises(ValueError, match="read-only"):
+        teacher.w_star[0] = 5.0
+    with pytest.raises(InvalidParameterTypeError, match=r"'w_star' .* array of floats"):
+        BradleyTerryTeacher(["1"] * EMB.dim, EMB)

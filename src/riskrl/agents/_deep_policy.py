@@ -71,7 +71,8 @@ def policy_forward(params: np.ndarray, obs: np.ndarray, obs_dim: int, act_dim: i
                    hidden: Sequence[int] = ()) -> np.ndarray:
     """Batched forward pass, one parameter vector per row: ``a = clip(f_theta(x), -1, 1)``.
 
-    Hidden layers use ``tanh``; the output is linear, clipped to the action box.
+    Hidden layers use ``tanh``; the output is linear, clipped to the action box [-1, 1]^d
+    (DeepPbRL refuses envs with another box).
 
     Parameters
     ----------

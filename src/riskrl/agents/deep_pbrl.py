@@ -117,7 +117,8 @@ class DeepPbRL(BaseAgent):
     ----------
     env_id : str or gymnasium.Env, default="riskrl/RiskyHalfCheetah-v0"
         Registered id (or an env, whose ``spec`` id and kwargs are used) of a continuous-action
-        env reporting ``info["x_velocity"]`` and, optionally, ``info["risk_event"]``.
+        env with the action box [-1, 1]^d reporting ``info["x_velocity"]`` and, optionally,
+        ``info["risk_event"]`` (another box is refused: rescale it with a wrapper).
     objective : {"cvar", "mean"}, default="cvar"
         CVaR_alpha of the learned trajectory reward, or its mean (the baseline).
     alpha : float in (0, 1], default=0.1
@@ -327,6 +328,13 @@ class DeepPbRL(BaseAgent):
                     f"DeepPbRL needs a Box action space and flat Box observations; {env_id!r} "
                     f"has {act} and {obs}."
                 )
+            if not (np.all(act.low == -1.0) and np.all(act.high == 1.0)):
+                # the policy's actions are clip(f(x), -1, 1), and the reward features' ||a||^2
+                # is in those units: another box would get actions outside it (or half of it)
+                raise InvalidParameterError(
+                    f"DeepPbRL acts in the box [-1, 1]^d; {env_id!r} has the action box "
+                    f"[{act.low.tolist()}, {act.high.tolist()}]. Register the env wrapped in "
+                    "gymnasium.wrappers.RescaleAction(env, -1.0, 1.0) and pass that id.")
             return int(obs.shape[0]), int(act.shape[0])
         finally:
             env.close()
@@ -549,6 +557,7 @@ class DeepPbRL(BaseAgent):
 
         validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)],
                            "DeepPbRL.evaluate")
+        validate_parameter("seed", seed, [Interval(Integral, 0, None)], "DeepPbRL.evaluate")
         self._check_learned()
         seeds = np.random.SeedSequence(int(seed)).generate_state(int(n_episodes))
         env_id, kwargs = self._env_spec()

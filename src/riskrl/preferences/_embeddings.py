@@ -153,6 +153,10 @@ class TrajectoryEmbedding:
             raise InvalidParameterError(
                 f"{type(self).__name__}.batch needs states of shape (n, {self.horizon + 1}) and "
                 f"actions of shape (n, {self.horizon}). Got {s.shape!r} and {a.shape!r}.")
+        if not (np.issubdtype(s.dtype, np.integer) and np.issubdtype(a.dtype, np.integer)):
+            raise InvalidParameterTypeError(  # (floats were truncated, NaN counted as 0)
+                f"{type(self).__name__}.batch needs int states and actions. Got dtypes "
+                f"{s.dtype} and {a.dtype}.")
         self._check_range(s, a)
         return self.features(self.stats_of(s, a))
 
@@ -211,6 +215,14 @@ class _CellEmbedding(TrajectoryEmbedding):
     n_actions: int
     horizon: int
 
+    def __post_init__(self) -> None:
+        # (the factories check too; this also covers direct construction and
+        # embedding_from_spec, i.e. a saved agent's params.json)
+        owner = type(self).__name__
+        for name in ("n_states", "n_actions", "horizon"):
+            validate_parameter(name, getattr(self, name), [Interval(Integral, 1, None)], owner)
+        _check_common(self.over, self.per_step, owner)
+
     @property
     def dim(self) -> int:
         return _n_cells(self)
@@ -254,7 +266,16 @@ class CappedVisitEmbedding(_CellEmbedding):
     cap: int = 1
     over: str = "state_action"
     per_step: bool = False
-    is_additive = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        validate_parameter("cap", self.cap, [Interval(Integral, 1, None)], type(self).__name__)
+
+    @property
+    def is_additive(self) -> bool:  # type: ignore[override]
+        """True where no count can reach the cap: cap >= H, or per-step cells (each cell
+        visited at most once); then phi is the plain visit count."""
+        return bool(self.cap >= self.horizon or self.per_step)
 
     @property
     def stat_bound(self) -> int:
@@ -370,4 +391,10 @@ def embedding_from_spec(spec: Mapping[str, Any]) -> TrajectoryEmbedding:
         from riskrl.errors import unknown_name
 
         raise unknown_name("embedding kind", kind, classes)
-    return classes[kind](**spec)
+    cls = classes[kind]
+    unknown = set(spec) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise InvalidParameterError(
+            f"The embedding spec of kind {kind!r} has unknown keys {sorted(unknown)!r}; valid "
+            f"keys are {sorted(cls.__dataclass_fields__)!r}.")
+    return cls(**spec)

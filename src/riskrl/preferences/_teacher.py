@@ -98,7 +98,11 @@ class BradleyTerryTeacher:
                 f"The 'embedding' parameter of {owner} must be a trajectory embedding with a "
                 f"'dim' and __call__(trajectory). Got {type(embedding).__name__} instead.")
         try:
-            w = np.asarray(w_star, dtype=np.float64)
+            arr = np.asarray(w_star)
+            if arr.dtype.kind not in "iuf":  # (strings such as "1" are not weights)
+                raise TypeError
+            # a copy: later changes to the caller's array (or the model's R) do not leak in
+            w = np.array(arr, dtype=np.float64, copy=True)
         except (TypeError, ValueError):
             raise InvalidParameterTypeError(
                 f"The 'w_star' parameter of {owner} must be an array of floats. Got "
@@ -111,6 +115,7 @@ class BradleyTerryTeacher:
             raise InvalidParameterError(
                 f"The 'w_star' parameter of {owner} must have the embedding's dimension "
                 f"{int(embedding.dim)} (len(w_star) == embedding.dim). Got length {w.shape[0]}.")
+        w.flags.writeable = False
         self.w_star = w
         self.embedding = embedding
         self.temperature = float(temperature)
