@@ -466,3 +466,71 @@ def test_load_checks_the_env(tmp_path):
             RAUCB.load(tmp_path / "a", gymnasium.make("riskrl/TabularMDP-v0", model=other))
     with pytest.raises(InvalidParameterError, match="observations of shape \\(2,\\)"):
         RAUCB.load(tmp_path / "a", SyntheticMDP(horizon=3))
+
+
+def test_act_takes_one_observation():
+    """act used to answer a batch with the first row's action (q_values takes batches)."""
+    agent = RAUCB(SyntheticMDP(horizon=3), n_samples=3, length_scale=0.3)
+    agent.learn(20)
+    X = np.random.default_rng(0).random((6, 2))
+    q = agent.q_values(X, 1)
+    assert [agent.act(x, 1) for x in X] == list(np.argmax(q, axis=1))
+    for bad in (X[:2], X[:0], X[:1]):
+        with pytest.raises(InvalidParameterError, match=r"RAUCB.act takes one observation .* use q_values"):
+            agent.act(bad, 1)
+    tab = RAUCB(gymnasium.make("riskrl/TabularMDP-v0", model=random_mdp(3, 2, 3, 0)),
+                kernel="onehot", n_samples=2)
+    tab.learn(3)
+    assert tab.act(1, 0) == int(np.argmax(tab.q_values([1], 0)[0]))
+    with pytest.raises(InvalidParameterError, match=r"takes one observation"):
+        tab.act([0, 1], 0)
+
+
+@pytest.mark.parametrize(("where", "edit", "match"), [
+    ("params", {"kernel": "foo"}, r"params.json' holds an invalid parameter: The 'kernel'"),
+    ("params", {"length_scale": -1.0}, r"invalid parameter: The 'length_scale'"),
+    ("params", {"beta": -5.0}, r"invalid parameter: The 'beta'"),
+    ("state", {"beta": np.array(50.0)}, r"state.npz' holds arrays that a RAUCB does not save: \['beta'\]"),
+])
+def test_load_refuses_edited_files(tmp_path, where, edit, match):
+    """load used to build whatever params.json said (Q changed by up to 1.3) and set every
+    array of state.npz as an attribute (agent.beta = array(50.))."""
+    import json
+
+    from riskrl._io import read_npz, write_npz
+
+    env = SyntheticMDP(horizon=3)
+    agent = RAUCB(env, n_samples=3, length_scale=0.3)
+    agent.learn(5)
+    agent.save(tmp_path / "a")
+    if where == "params":
+        meta = json.loads((tmp_path / "a" / "params.json").read_text())
+        meta["params"].update(edit)
+        (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
+    else:
+        arrays = read_npz(tmp_path / "a" / "state.npz")
+        write_npz(tmp_path / "a" / "state.npz", {**arrays, **edit})
+    with pytest.raises(InvalidParameterError, match=match):
+        RAUCB.load(tmp_path / "a", env)
+
+
+def test_env_without_reward_bounds_is_refused():
+    class NoBounds(SyntheticMDP):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            del self.reward_bounds
+
+    with pytest.raises(InvalidParameterError, match=r"RAUCB needs an environment declaring 'reward_bounds'"):
+        RAUCB(NoBounds(horizon=3), n_samples=2).learn(1)
+
+
+def test_positional_order_is_the_issues():
+    """RAUCB(env, risk, n_samples, beta, lam, kernel, length_scale, action_kernel, resample,
+    solver, seed); the rest keyword-only (nu used to sit between length_scale and
+    action_kernel, so the issue's order gave 'delta' to nu)."""
+    env = SyntheticMDP(horizon=3)
+    agent = RAUCB(env, CVaR(0.2), 3, 0.5, 2.0, "rbf", 0.3, "delta", "once", "exact", 7)
+    params = agent.get_params()
+    assert [params[k] for k in ("n_samples", "beta", "lam", "length_scale", "seed")] == [3, 0.5, 2.0, 0.3, 7]
+    with pytest.raises(TypeError):
+        RAUCB(env, CVaR(0.2), 3, 0.5, 2.0, "rbf", 0.3, "delta", "once", "exact", 7, 2.5)

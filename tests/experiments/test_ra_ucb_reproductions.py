@@ -236,6 +236,12 @@ def test_risk_label():
                                                               r"n_eval\. Got 20"),
     ({"risks": ("cvar:1.5",)}, InvalidParameterError, r"'config.risks' parameter"),
     ({"risks": ()}, InvalidParameterError, r"'config.risks' .* at least one"),
+    # RA-UCB's own hyper-parameters (they used to fail after the folder was made)
+    ({"risks": ("var:0.1",)}, InvalidParameterError, r"'config.risks' .* coherent .* 'var:0.1'"),
+    ({"beta": -1.0}, InvalidParameterError, r"'config' of .*'beta' parameter of RAUCB"),
+    ({"solver": "nystorm"}, InvalidParameterError, r"'config' of .*'solver' parameter of RAUCB"),
+    ({"length_scale": 0.0}, InvalidParameterError, r"'length_scale'"),
+    ({"length_scale": float("nan")}, InvalidParameterError, r"'length_scale'"),
 ])
 def test_bad_config_refused_before_any_work(tmp_path, change, exc, match):
     for module, name in ((nav, "navigation"), (fx, "forex")):
@@ -246,4 +252,8 @@ def test_bad_config_refused_before_any_work(tmp_path, change, exc, match):
                                                         r"reproduce\('ra-ucb-forex'\) must be a "
                                                         r"ForexConfig or None\. Got dict"):
         fx.reproduce(tmp_path / "out", config={"n_episodes": 3}, progress=False)
+    assert not (tmp_path / "out").exists()
+    cfg = dataclasses.replace(nav.QUICK, random_start=2.0)
+    with pytest.raises(InvalidParameterError, match=r"'config.random_start'"):
+        nav.reproduce(tmp_path / "out", config=cfg, progress=False)
     assert not (tmp_path / "out").exists()

@@ -19,7 +19,7 @@ import numpy as np
 
 from riskrl._io import read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
-from riskrl.errors import InvalidParameterError
+from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["BaseAgent", "History", "greedy_with_priority"]
 
@@ -177,10 +177,27 @@ class BaseAgent:
         if first in cls._not_saved_params:
             params[first] = env
         agent = cls(**params)
+        try:  # the constraint table (as learn checks it): a hand-edited params.json
+            validate_params(agent)
+        except (InvalidParameterError, InvalidParameterTypeError) as exc:
+            raise InvalidParameterError(
+                f"{cls.__name__}.load: {str(path / 'params.json')!r} holds an invalid "
+                f"parameter: {exc}") from None
+        unknown = sorted(name for name in state if not cls._saved_array(name))
+        if unknown:
+            raise InvalidParameterError(
+                f"{cls.__name__}.load: {str(path / 'state.npz')!r} holds arrays that a "
+                f"{cls.__name__} does not save: {unknown!r} (expected names among "
+                f"{sorted(cls._state_attributes)!r}).")
         for name, value in state.items():
             setattr(agent, name, value)
         agent._after_load()
         return agent
+
+    @classmethod
+    def _saved_array(cls, name: str) -> bool:
+        """Whether ``state.npz`` may hold an array called ``name`` (see ``save``)."""
+        return name in cls._state_attributes
 
     def _after_load(self) -> None:
         """Hook for subclasses to rebuild derived state after ``load``."""

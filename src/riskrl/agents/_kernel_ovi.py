@@ -116,6 +116,19 @@ class KernelOVI(BaseAgent):
     def _rho(self, values: np.ndarray) -> np.ndarray:
         return values[:, 0]
 
+    def _validate_params(self) -> None:
+        super()._validate_params()
+        if self._observed_samples:  # KOVI (RA-UCB checks its weak simulator first)
+            self._check_env_declares()
+
+    def _check_env_declares(self) -> None:
+        base = self._base_env()
+        for attr in ("horizon", "reward_bounds"):
+            if not hasattr(base, attr):
+                raise InvalidParameterError(
+                    f"{self._owner} needs an environment declaring {attr!r} (the horizon H and "
+                    f"the per-step reward bounds); {type(base).__name__} has none.")
+
     # --- setup --------------------------------------------------------------------------------
     def _setup(self, n_episodes: int) -> None:
         env = self.env
@@ -566,8 +579,9 @@ class KernelOVI(BaseAgent):
         h = self._check_step(step)
         return self._q_matrix(h, self._scale(self._check_observations(observations))).T
 
-    def _check_observations(self, observations: Any) -> np.ndarray:
-        space, owner = self.env.observation_space, f"{type(self).__name__}.act"
+    def _check_observations(self, observations: Any, owner: str | None = None) -> np.ndarray:
+        space = self.env.observation_space
+        owner = owner or f"{type(self).__name__}.q_values"
         if isinstance(space, spaces.Discrete):
             return check_observations(observations, owner, n_states=int(space.n))
         return check_observations(observations, owner, shape=self._raw[0])
@@ -580,8 +594,20 @@ class KernelOVI(BaseAgent):
         return self._q_from(h, mu, self._fresh_s2(layer, self._group_blocks(layer, Kx)))
 
     def act(self, observation: Any, step: int) -> int:
-        """Greedy action of the current Q at ``step`` (0-based); ties to the lowest index."""
-        return int(np.argmax(self.q_values(observation, step)[0]))
+        """Greedy action of the current Q at ``step`` (0-based) at one observation; ties to
+        the lowest index (``q_values`` takes batches)."""
+        self._check_fitted()
+        owner = f"{type(self).__name__}.act"
+        h = self._check_step(step)
+        space = self.env.observation_space
+        one = np.ndim(observation) == 0 if isinstance(space, spaces.Discrete) else (
+            np.shape(observation) == tuple(self._raw[0]))
+        if not one:
+            raise InvalidParameterError(
+                f"{owner} takes one observation (shape {tuple(self._raw[0])!r}). Got shape "
+                f"{np.shape(observation)!r}; use q_values(observations, step) for a batch.")
+        X = self._scale(self._check_observations(observation, owner))
+        return int(np.argmax(self._q_matrix(h, X)[:, 0]))
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "_layers"):

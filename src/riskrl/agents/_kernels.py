@@ -73,6 +73,11 @@ class StateKernel:
     """
 
     def __init__(self, name: str, length_scale: float | np.ndarray = 1.0, nu: float = 2.5):
+        if name not in ("rbf", "matern", "onehot") or (name == "matern"
+                                                       and nu not in (0.5, 1.5, 2.5)):
+            raise InvalidParameterError(  # (the agents validate first: this is a safety net)
+                f"StateKernel: unknown kernel {name!r} (nu={nu!r}); use 'rbf', 'onehot' or "
+                "'matern' with nu in {0.5, 1.5, 2.5}.")
         self.name = name
         self.length_scale = np.asarray(length_scale, dtype=np.float64)
         self.nu = float(nu)

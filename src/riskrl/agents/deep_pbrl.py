@@ -597,6 +597,10 @@ class DeepPbRL(BaseAgent):
         write_npz(path / "state.npz", arrays)
         return path
 
+    @classmethod
+    def _saved_array(cls, name: str) -> bool:
+        return name in cls._state_attributes or name.startswith(_REWARD_PREFIX)
+
     def _after_load(self) -> None:
         state = {name[len(_REWARD_PREFIX):]: value for name, value in list(vars(self).items())
                  if name.startswith(_REWARD_PREFIX)}

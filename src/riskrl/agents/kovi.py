@@ -89,18 +89,6 @@ class KOVI(KernelOVI):
         self.n_jobs = n_jobs
         self.seed = seed
 
-    def _validate_params(self) -> None:
-        super()._validate_params()
-        base = getattr(self.env, "unwrapped", self.env)
-        for attr in ("horizon", "reward_bounds"):
-            if not hasattr(base, attr):
-                from riskrl.errors import InvalidParameterError
-
-                raise InvalidParameterError(
-                    f"KOVI needs an environment declaring {attr!r} (the horizon H and the "
-                    f"per-step reward bounds); {type(base).__name__} has none."
-                )
-
     def _objective(self) -> Any:
         from riskrl.risk import Expectation
 

@@ -100,14 +100,17 @@ class RAUCB(KernelOVI):
         State kernel (see :mod:`riskrl.agents._kernels`); "onehot" makes it tabular.
     length_scale : float > 0 or sequence of floats, default=1.0
         In observation units (one per dimension allowed).
-    nu : {0.5, 1.5, 2.5}, default=2.5
-        Matérn smoothness (kernel="matern" only).
     action_kernel : "delta" or ndarray of shape (A, A), default="delta"
         Kernel between actions; "delta" (Kronecker) makes the Gram matrix block-diagonal
         per action, which the solvers exploit. A PSD matrix shares data across actions.
     resample : {"once", "every_episode"}, default="once"
         Draw each pair's m samples once and keep them, or redraw them every episode.
     solver : {"exact", "nystrom"}, default="exact"
+    seed : int >= 0 or None, default=0
+        Root of the agent's random streams (env reset, weak simulator, tie-breaking). The
+        positional order up to here is the issue's; the parameters below are keyword-only.
+    nu : {0.5, 1.5, 2.5}, default=2.5
+        Matérn smoothness (kernel="matern" only).
     n_landmarks : int >= 1, default=256
         Nyström rank per step (split evenly across the action blocks).
     landmark_tol : float in [0, 1), default=0.05
@@ -122,8 +125,6 @@ class RAUCB(KernelOVI):
         1e-15 relative (same actions in the tests) and bit for bit for a given ``n_jobs``.
     allow_noncoherent : bool, default=False
         Accept a non-coherent measure (VaR, entropic, mean-variance): outside the theory.
-    seed : int >= 0 or None, default=0
-        Root of the agent's random streams (env reset, weak simulator, tie-breaking).
 
     Attributes
     ----------
@@ -195,16 +196,17 @@ class RAUCB(KernelOVI):
         lam: float | None = None,
         kernel: str = "rbf",
         length_scale: float | Any = 1.0,
-        nu: float = 2.5,
         action_kernel: str | Any = "delta",
         resample: str = "once",
         solver: str = "exact",
+        seed: int | None = 0,
+        *,
+        nu: float = 2.5,
         n_landmarks: int = 256,
         landmark_tol: float = 0.05,
         max_cache_gb: float = 8.0,
         n_jobs: int | None = None,
         allow_noncoherent: bool = False,
-        seed: int | None = 0,
     ):
         self.env = env
         self.risk = risk
@@ -234,6 +236,7 @@ class RAUCB(KernelOVI):
                 "pass allow_noncoherent=True to use it anyway."
             )
         require_weak_simulator(self.env, "RAUCB")
+        self._check_env_declares()
         self.risk_ = rho
 
     def _rho(self, values: np.ndarray) -> np.ndarray:

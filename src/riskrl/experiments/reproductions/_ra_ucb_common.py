@@ -244,10 +244,31 @@ def check_config(cfg: Any, config_cls: type, owner: str) -> None:
             f"The 'config.risks' parameter of {owner} must list at least one risk string.")
     for risk in risks:
         try:
-            risk_measure(risk)
+            rho = risk_measure(risk)
         except (ValueError, TypeError) as exc:
             raise InvalidParameterError(
                 f"The 'config.risks' parameter of {owner}: {exc}") from None
+        if not rho.is_coherent:  # (RAUCB refuses them: fail before any work)
+            raise InvalidParameterError(
+                f"The 'config.risks' parameter of {owner} must list coherent risk measures "
+                f"(RA-UCB's theory). Got {risk!r}.")
+    # RA-UCB's own hyper-parameters, against its constraint table (no env needed)
+    from riskrl._validation import validate_params
+    from riskrl.agents import RAUCB
+
+    agent = RAUCB(None, n_samples=cfg.n_samples, beta=cfg.beta,
+                  length_scale=cfg.length_scale, solver=cfg.solver,
+                  n_landmarks=cfg.n_landmarks)
+    try:
+        validate_params(agent)
+    except (ValueError, TypeError) as exc:
+        raise InvalidParameterError(f"The 'config' of {owner}: {exc}") from None
+    checks = {"random_start": [Interval(Real, 0, 1, closed="both")],
+              "resolution": [Interval(Real, 0, None, closed="neither")],
+              "n_angles": [Interval(Integral, 1, None)]}
+    for name, rule in checks.items():
+        if name in names:
+            validate_parameter(f"config.{name}", getattr(cfg, name), rule, owner)
 
 
 def risk_label(spec: str) -> str:
