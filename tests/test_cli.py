@@ -93,6 +93,9 @@ RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
     (["reproduce", "ra-pbrl-static", "--quick", "--out", "{tmp}/afile"],
      "--out '{tmp}/afile' exists and is not a directory."),
     (["demo", "--out", "{tmp}/afile"], "--out '{tmp}/afile' exists and is not a directory."),
+    (["run", "--algo", "icvar-rm", "--env", "riskrl/TabularMDP-v0", "--teacher-kwargs",
+      "temperature=2", "--out", "{tmp}/r"],
+     "teacher_kwargs are given but no algorithm of the grid (icvar-rm) learns from a"),
 ])
 def test_user_errors_exit_2_one_line_no_traceback(tmp_path, args, match):
     (tmp_path / "typo.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n'

@@ -534,3 +534,37 @@ def test_positional_order_is_the_issues():
     assert [params[k] for k in ("n_samples", "beta", "lam", "length_scale", "seed")] == [3, 0.5, 2.0, 0.3, 7]
     with pytest.raises(TypeError):
         RAUCB(env, CVaR(0.2), 3, 0.5, 2.0, "rbf", 0.3, "delta", "once", "exact", 7, 2.5)
+
+
+def test_transforming_wrappers_are_refused():
+    """The weak simulator is env.unwrapped's: a wrapper that transforms observations or rewards
+    would mix units silently; wrappers that only record or check pass."""
+    from gymnasium.wrappers import NormalizeObservation, RecordEpisodeStatistics, TransformReward
+
+    make = lambda: gymnasium.make("riskrl/RobotNavigation-v0")  # noqa: E731
+    RAUCB(RecordEpisodeStatistics(make()), n_samples=2, length_scale=1.5).learn(1)
+    for env, name in ((NormalizeObservation(make()), "NormalizeObservation"),
+                      (TransformReward(make(), lambda r: 2.0 * r), "TransformReward")):
+        with pytest.raises(InvalidParameterError, match=rf"wrapped in {name}, which transforms"):
+            RAUCB(env, n_samples=2).learn(1)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"callback": 5}, r"'callback' parameter of RAUCB.learn must be None or a callable"),
+    ({"progress": "no"}, r"'progress' parameter of RAUCB.learn must be a bool"),
+])
+def test_learn_options_are_checked_before_the_first_episode(kwargs, match):
+    agent = RAUCB(SyntheticMDP(horizon=3), n_samples=2)
+    with pytest.raises(TypeError, match=match):
+        agent.learn(2, **kwargs)
+    assert not hasattr(agent, "history_")
+
+
+def test_save_with_a_custom_distortion_says_why_it_cannot(tmp_path):
+    from riskrl.errors import InvalidParameterTypeError
+    from riskrl.risk import Distortion
+
+    agent = RAUCB(SyntheticMDP(horizon=3), risk=Distortion(lambda u: np.sqrt(u)), n_samples=2)
+    agent.learn(1)
+    with pytest.raises(InvalidParameterTypeError, match=r"RAUCB.save: the 'risk' parameter .* no string form"):
+        agent.save(tmp_path / "a")

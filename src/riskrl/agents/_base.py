@@ -54,6 +54,18 @@ def _read_saved(path: Path, owner: str) -> tuple[dict[str, Any], dict[str, np.nd
     return meta, state
 
 
+def check_learn_options(progress: Any, callback: Any, owner: str) -> None:
+    """``progress`` must be a bool and ``callback`` None or callable (checked before the first
+    episode: a bad callback used to fail only after it)."""
+    if not isinstance(progress, bool | np.bool_):
+        raise InvalidParameterTypeError(
+            f"The 'progress' parameter of {owner} must be a bool. Got {progress!r} instead.")
+    if callback is not None and not callable(callback):
+        raise InvalidParameterTypeError(
+            f"The 'callback' parameter of {owner} must be None or a callable "
+            f"callback(agent, episode). Got {callback!r} instead.")
+
+
 def greedy_with_priority(q: np.ndarray, prio: np.ndarray) -> np.ndarray:
     """Greedy actions over the last axis of ``q``, ties broken by the highest ``prio``.
 
@@ -142,7 +154,14 @@ class BaseAgent:
     # --- persistence -------------------------------------------------------------------------
     def _param_to_json(self, name: str, value: Any) -> Any:
         if hasattr(value, "spec_string"):
-            return value.spec_string()
+            try:
+                return value.spec_string()
+            except InvalidParameterTypeError:  # e.g. Distortion(g): its g is code
+                raise InvalidParameterTypeError(
+                    f"{type(self).__name__}.save: the {name!r} parameter {value!r} has no string "
+                    "form, so it cannot be saved in plain formats (riskrl never pickles). Use "
+                    "a measure with one (riskrl list risks), or keep the agent in memory."
+                ) from None
         return value
 
     @classmethod

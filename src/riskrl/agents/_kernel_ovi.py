@@ -74,7 +74,7 @@ from gymnasium import spaces
 
 from riskrl._validation import check_observations, check_step
 from riskrl.agents import _kernel_cache
-from riskrl.agents._base import BaseAgent, History, greedy_with_priority
+from riskrl.agents._base import BaseAgent, History, check_learn_options, greedy_with_priority
 from riskrl.agents._kernel_cache import KernelCache
 from riskrl.agents._kernel_layers import Layer as _Layer
 from riskrl.agents._kernel_layers import RegretTracker as _RegretTracker
@@ -645,6 +645,7 @@ class KernelOVI(BaseAgent):
         """
         self._validate_params()
         self._validate_n_episodes(n_episodes)
+        check_learn_options(progress, callback, f"{type(self).__name__}.learn")
         n_jobs = self._n_threads()
         with blas_threads(1), ThreadPoolExecutor(n_jobs) if n_jobs > 1 else nullcontext() as pool:
             self._pool, self._tls = pool, threading.local()  # (tls: per-thread work arrays)

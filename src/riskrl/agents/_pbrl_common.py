@@ -39,7 +39,7 @@ from riskrl._validation import (
     check_step,
     validate_parameter,
 )
-from riskrl.agents._base import BaseAgent, History
+from riskrl.agents._base import BaseAgent, History, check_learn_options
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["TransitionConfidence", "RewardConfidence", "PbRLBase", "check_preference"]
@@ -297,6 +297,7 @@ class PbRLBase(BaseAgent):
 
         self._setup(n_episodes, teacher)
         owner = type(self).__name__
+        check_learn_options(progress, None, f"{owner}.learn")
         K, H, emb = int(n_episodes), self.model_.horizon, self.embedding_
         has_w = self._w_star is not None
         v_star = self._optimal_value() if has_w else np.nan

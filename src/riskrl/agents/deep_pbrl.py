@@ -71,7 +71,7 @@ import numpy as np
 
 from riskrl._io import read_npz, write_npz
 from riskrl._validation import InstanceOf, Interval, NoneOk, StrOptions, check_observations
-from riskrl.agents._base import BaseAgent, History
+from riskrl.agents._base import BaseAgent, History, check_learn_options
 from riskrl.agents._deep_policy import (
     ObsNormalizer,
     cvar_gradient_weights,
@@ -377,6 +377,7 @@ class DeepPbRL(BaseAgent):
 
         validate_parameter("n_iterations", n_iterations, [Interval(Integral, 1, None)],
                            "DeepPbRL.learn")
+        check_learn_options(progress, None, "DeepPbRL.learn")
         self._validate_params()
         require_torch()
         if getattr(self, "policy_mean_", None) is None or not hasattr(self, "reward_model_"):

@@ -37,7 +37,7 @@ from riskrl._validation import (
     check_step,
     validate_parameter,
 )
-from riskrl.agents._base import BaseAgent, History, greedy_with_priority
+from riskrl.agents._base import BaseAgent, History, check_learn_options, greedy_with_priority
 from riskrl.errors import InvalidParameterError, RiskrlError
 
 __all__ = ["ICVaRRM"]
@@ -166,6 +166,7 @@ class ICVaRRM(BaseAgent):
         self._validate_params()
         validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)],
                            "ICVaRRM.learn")
+        check_learn_options(progress, callback, "ICVaRRM.learn")
         M, env = self._resolve()
         self._model = M
         H, S, A = M.horizon, M.n_states, M.n_actions

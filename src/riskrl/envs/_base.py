@@ -16,6 +16,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from riskrl.errors import InvalidParameterError
+
 __all__ = ["WeakSimulator", "has_weak_simulator", "require_weak_simulator"]
 
 
@@ -54,4 +56,27 @@ def require_weak_simulator(env: Any, owner: str) -> Any:
             "environment (riskrl/RobotNavigation-v0, riskrl/ForexTrading-v0, "
             "riskrl/TabularMDP-v0) or implement that method."
         )
+    _refuse_transforming_wrappers(env, base, owner)
     return base
+
+
+def _refuse_transforming_wrappers(env: Any, base: Any, owner: str) -> None:
+    """The weak simulator is ``env.unwrapped``'s, in its own observation, action and reward
+    units, while episodes step through the wrappers: a wrapper that changes any of them
+    (an observation/action/reward wrapper, or other spaces) would mix the two silently."""
+    import gymnasium
+
+    kinds = (gymnasium.ObservationWrapper, gymnasium.ActionWrapper, gymnasium.RewardWrapper)
+    layer = env
+    while isinstance(layer, gymnasium.Wrapper):
+        changed = isinstance(layer, kinds) or (
+            layer.observation_space != base.observation_space
+            or layer.action_space != base.action_space)
+        if changed:
+            raise InvalidParameterError(
+                f"{owner} draws its weak-simulator samples from env.unwrapped "
+                f"({type(base).__name__}), but the env is wrapped in {type(layer).__name__}, "
+                "which transforms observations, actions or rewards: the samples and the "
+                "episodes would be in different units. Pass the env without that wrapper (a "
+                "transformed simulator needs its own sample_transitions).")
+        layer = layer.env

@@ -555,6 +555,19 @@ def check_cells(cells: list[dict[str, Any]], source: str = "config") -> None:
 
     from riskrl.experiments.config import ConfigError
 
+    def learns_from_teacher(algo: str) -> bool:
+        try:
+            return reward_source(algo) == "teacher"
+        except (ValueError, TypeError, ImportError):  # reported with its cell below
+            return True
+
+    if any(cell.get("teacher_kwargs") for cell in cells) and not any(
+            learns_from_teacher(cell["algo"]) for cell in cells):
+        algos = sorted({str(cell["algo"]) for cell in cells})
+        raise ConfigError(
+            f"{source}: teacher_kwargs are given but no algorithm of the grid ({', '.join(algos)}) "
+            "learns from a preference teacher (ra-pbrl, pbop, icvar-rlhf): they would be "
+            "ignored. Remove them, or add such an algorithm.")
     seen: set[str] = set()
     for cell in cells:
         key = json.dumps([cell[k] for k in ("algo", "env", "risk", "env_kwargs", "algo_kwargs",
