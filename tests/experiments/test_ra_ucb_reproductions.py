@@ -220,6 +220,13 @@ def test_check_claims_lines():
     table["mean"] = [1.0, 2.0, 3.0]
     assert "best mean at alpha = 0.1 (claim: 0.9) -> does not hold" in "\n".join(
         nav.check_claims(table, ("cvar:0.9", "cvar:0.5", "cvar:0.1")))
+    # ties (e.g. every policy reaches the goal without a fall) do not depend on the row order
+    table["mean"] = [2.0, 3.0, 3.0]
+    table["min"] = [0.0, 0.0, 0.0]
+    for rows in (table, table.iloc[::-1]):
+        text = "\n".join(nav.check_claims(rows, ("cvar:0.9", "cvar:0.5", "cvar:0.1")))
+        assert "best mean at alpha = 0.5 and 0.1 (tied) (claim: 0.9) -> does not hold" in text
+        assert "best min at alpha = 0.9 and 0.5 and 0.1 (tied)" in text
 
 
 def test_risk_label():

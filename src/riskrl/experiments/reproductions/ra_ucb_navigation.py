@@ -306,17 +306,25 @@ def check_claims(table: Any, risks: tuple[str, ...]) -> list[str]:
         a = sub["risk"].map(alphas).to_numpy()
         order = np.argsort(-a)  # alpha falling
 
-        def best(col: str, sub: Any = sub, a: np.ndarray = a) -> float:
-            return float(a[int(np.nanargmax(sub[col].to_numpy()))])
+        def best(col: str, sub: Any = sub, a: np.ndarray = a) -> list[float]:
+            """Every alpha attaining the column's best value (ties to rounding), falling."""
+            x = sub[col].to_numpy(dtype=np.float64)
+            top = np.nanmax(x)
+            return sorted({float(v) for v in a[x >= top - 1e-12 * max(1.0, abs(top))]},
+                          reverse=True)
+
+        def at(alphas_: list[float]) -> str:
+            return " and ".join(f"{v:g}" for v in alphas_) + (" (tied)" if len(alphas_) > 1
+                                                               else "")
 
         fmt = ", ".join(f"{alphas[r]:g}: mean {m:.3f} / {CV} {c:.3f} / min {n:.3f}"
                         for r, m, c, n in zip(sub["risk"], sub["mean"], sub[CV], sub["min"]))
         lines.append(f"{algo}: {fmt}")
-        lines.append(f"  best mean at alpha = {best('mean'):g} (claim: {hi_a:g}) -> "
-                     f"{'holds' if best('mean') == hi_a else 'does not hold'}")
-        lines.append(f"  best {CV} at alpha = {best(CV):g} (claim: {lo_a:g}) -> "
-                     f"{'holds' if best(CV) == lo_a else 'does not hold'}; best min at "
-                     f"alpha = {best('min'):g}")
+        lines.append(f"  best mean at alpha = {at(best('mean'))} (claim: {hi_a:g}) -> "
+                     f"{'holds' if hi_a in best('mean') else 'does not hold'}")
+        lines.append(f"  best {CV} at alpha = {at(best(CV))} (claim: {lo_a:g}) -> "
+                     f"{'holds' if lo_a in best(CV) else 'does not hold'}; best min at "
+                     f"alpha = {at(best('min'))}")
         d = sub["cliff_dist"].to_numpy()[order]
         mono = bool(np.all(np.diff(d) > 0))
         lines.append("  cliff distance as alpha falls: " + " -> ".join(f"{x:.3f}" for x in d)
