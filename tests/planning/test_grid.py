@@ -242,3 +242,14 @@ def test_changed_parameters_are_used_by_the_next_plan():
     finer = GridPlanner(env, "cvar:0.1", resolution=0.25, n_angles=8).plan()
     assert planner.V_.shape == finer.V_.shape != fresh.V_.shape
     np.testing.assert_array_equal(planner.V_, finer.V_)
+
+
+def test_plan_again_after_the_env_is_edited_in_place():
+    """The setup was keyed on id(env) alone: env.slip = 0 between two plan() calls reused the
+    slippery transitions."""
+    env = RobotNavigationEnv()
+    planner = GridPlanner(env, CVaR(0.5), 1.0, 4).plan()
+    slippery = planner.start_value_
+    env.slip = 0.0
+    assert planner.plan().start_value_ == GridPlanner(env, CVaR(0.5), 1.0, 4).plan().start_value_
+    assert planner.start_value_ != slippery

@@ -123,7 +123,8 @@ class GridPlanner:
     def _setup(self) -> None:
         # Set up again whenever a parameter changed since the last setup (set_params-style
         # edits of risk, resolution, n_angles or env between two plan() calls).
-        key = (id(self.env), repr(self.risk), repr(self.resolution), repr(self.n_angles))
+        key = (id(self.env), _env_signature(self.env), repr(self.risk), repr(self.resolution),
+               repr(self.n_angles))
         if getattr(self, "_setup_key", None) == key:
             return
         owner = type(self).__name__
@@ -249,6 +250,20 @@ class GridPlanner:
     def _check_fitted(self) -> None:
         if not hasattr(self, "V_"):
             raise InvalidParameterError(f"{type(self).__name__} is not planned yet: call plan().")
+
+
+def _env_signature(env: Any) -> str:
+    """The env's constructor parameters as text: an env edited in place (``env.slip = 0.5``)
+    between two ``plan()`` calls sets the planner up again instead of reusing stale
+    transitions."""
+    import inspect
+
+    base = getattr(env, "unwrapped", env)
+    try:
+        names = [p for p in inspect.signature(type(base).__init__).parameters if p != "self"]
+    except (TypeError, ValueError):
+        return ""
+    return repr([(name, getattr(base, name, None)) for name in names])
 
 
 def _start_of(base: Any) -> np.ndarray:
