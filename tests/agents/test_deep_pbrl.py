@@ -455,3 +455,11 @@ def test_evaluate_seed_is_validated(seed):
     agent.learn(1)
     with pytest.raises((InvalidParameterError, TypeError), match=r"'seed' parameter of DeepPbRL.evaluate"):
         agent.evaluate(2, seed=seed)
+
+
+@pytest.mark.parametrize("sums", [np.ones((2, 4)), np.ones(5), np.full((1, 5), np.nan)])
+def test_reward_checks_its_sums(sums):
+    agent = DeepPbRL(seed=0, **TINY)
+    agent.learn(1)
+    with pytest.raises(InvalidParameterError, match=r"'sums' of DeepPbRL.reward .* shape \(n, 5\)"):
+        agent.reward(sums)

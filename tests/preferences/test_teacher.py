@@ -99,3 +99,9 @@ def test_w_star_is_a_copy():
         teacher.w_star[0] = 5.0
     with pytest.raises(InvalidParameterTypeError, match=r"'w_star' .* array of floats"):
         BradleyTerryTeacher(["1"] * EMB.dim, EMB)
+
+
+def test_feature_shapes_that_do_not_broadcast_name_both():
+    teacher = BradleyTerryTeacher(np.ones(EMB.dim), EMB, rng=0)
+    with pytest.raises(InvalidParameterError, match=r"'phi1' \(3, 4\) and 'phi2' \(2, 4\) .* broadcast"):
+        teacher.prefer_features(np.zeros((3, EMB.dim)), np.zeros((2, EMB.dim)))

@@ -518,6 +518,12 @@ class DeepPbRL(BaseAgent):
     def reward(self, sums: np.ndarray) -> np.ndarray:
         """The learned trajectory reward of per-step sums (see ``rollout``), shape (n,)."""
         self._check_learned()
+        sums = np.asarray(sums, dtype=np.float64)
+        if sums.ndim != 2 or sums.shape[1] != 5 or not np.isfinite(sums).all():
+            raise InvalidParameterError(
+                "The 'sums' of DeepPbRL.reward must be finite per-trajectory sums of shape "
+                f"(n, 5) (velocity, |a|^2, events, events x velocity, velocity^2; see rollout). "
+                f"Got shape {sums.shape}.")
         return predict(self.reward_model_, embed(sums, int(self.horizon), self.features))
 
     # --- acting and evaluation ---------------------------------------------------------------

@@ -151,6 +151,13 @@ class BradleyTerryTeacher:
         """P(o = 1) for embeddings phi1, phi2 of shape (..., dim) (mistakes included)."""
         p1 = self._check_features(phi1, "phi1")
         p2 = self._check_features(phi2, "phi2")
+        try:
+            np.broadcast_shapes(p1.shape, p2.shape)
+        except ValueError:
+            raise InvalidParameterError(
+                f"The 'phi1' {p1.shape} and 'phi2' {p2.shape} of "
+                f"{type(self).__name__}.probability_features must broadcast together (one "
+                "comparison per row).") from None
         diff = (p1 - p2) @ self.w_star / self.temperature
         p = np.asarray(self._sigma(diff), dtype=np.float64)
         m = self.mistake_prob
