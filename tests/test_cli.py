@@ -215,6 +215,13 @@ def test_sweep_summary_one_row_per_episodes_value(tmp_path):
     ("w_star=[1,2,3],cap=2", {"w_star": [1, 2, 3], "cap": 2}),
     ("kind=capped_visit,over=state", {"kind": "capped_visit", "over": "state"}),
     ("x=Inf", {"x": float("inf")}),
+    # commas inside strings and tables do not split pairs; unquoted paths are strings
+    ('s="a,b=c",x=1', {"s": "a,b=c", "x": 1}),
+    ('embedding={kind="capped_visit", cap=2},seed2=3',
+     {"embedding": {"kind": "capped_visit", "cap": 2}, "seed2": 3}),
+    ("xml_file=/home/me/c.xml,a=./a,b=~/a,c=.venv", {"xml_file": "/home/me/c.xml", "a": "./a",
+                                                    "b": "~/a", "c": ".venv"}),
+    ("p=runs/x=1/y,d=a b,v=-3,e=1e-3", {"p": "runs/x=1/y", "d": "a b", "v": -3, "e": 0.001}),
 ])
 def test_parse_kwargs_values(text, expected):
     from riskrl.cli import _parse_kwargs
@@ -250,4 +257,4 @@ def test_kwargs_help_states_the_rule():
     assert result.exit_code == 0
     text = re.sub(r"[\s│]+", " ", result.output)  # rich's box and line wrapping
     assert "true/false in any case are booleans" in text
-    assert "none/null or a broken number, list or string is an error" in text
+    assert "none/null or a broken number, list, table or string is an error" in text

@@ -69,15 +69,19 @@ def read_json(path: str | os.PathLike) -> Any:
 def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path:
     """Write numeric arrays to ``.npz`` atomically; object arrays are refused (no pickle)."""
     import io
+    import zipfile
 
-    clean = {}
-    for key, value in arrays.items():
-        arr = np.asarray(value)
-        if arr.dtype == object:
-            raise TypeError(f"write_npz: array {key!r} has dtype object, which needs pickle.")
-        clean[key] = arr
     buf = io.BytesIO()
-    np.savez(buf, **clean)
+    # (written entry by entry, as np.savez would, but without its keyword arguments: keys
+    # such as 'file' or 'allow_pickle' are arrays like any other)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            arr = np.asarray(value)
+            if arr.dtype.hasobject:  # also structured dtypes with an object field
+                raise TypeError(f"write_npz: array {key!r} has dtype {arr.dtype}, which holds "
+                                "Python objects and needs pickle.")
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
     return atomic_write_bytes(path, buf.getvalue())
 
 

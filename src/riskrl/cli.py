@@ -81,17 +81,44 @@ class RiskrlValueError(RiskrlError, ValueError):
 
 #: How ``key=value`` values are read (the ``--env-kwargs`` etc. help text).
 KWARGS_RULE = ("JSON object, or key=value pairs separated by commas whose values are TOML "
-               "(3, 0.5, true, \"s\", [1, 2]); true/false in any case are booleans, a bare "
-               "word is a string (model=random), and none/null or a broken number, list or "
-               "string is an error")
+               "(3, 0.5, true, \"s\", [1, 2], {k = 1}); true/false in any case are booleans, "
+               "any other unquoted text is a string (model=random, path=./data/x.csv), and "
+               "none/null or a broken number, list, table or string is an error")
 
 #: Bare words read as a literal in any case (TOML only knows true, false, inf, nan).
 _WORD_LITERALS: dict[str, Any] = {"true": True, "false": False, "inf": float("inf"),
                                   "+inf": float("inf"), "-inf": float("-inf"),
                                   "nan": float("nan")}
-#: Separates key=value pairs: a comma followed by ``key=`` (a list value keeps its commas).
-_PAIR_SPLIT = re.compile(r",(?=\s*[A-Za-z_][\w.-]*\s*=)")
-_BARE_WORD = re.compile(r"[A-Za-z_][\w.:/-]*")
+_KEY = re.compile(r"\s*[A-Za-z_][\w.-]*\s*=")
+#: Unquoted text that looks like a number, a list, a table or a quoted string but does not
+#: parse as one (4.0.1, [1, 2, "abc): an error rather than a string.
+_BROKEN_LITERAL = re.compile(r"[+-]?\.?\d[\w.+-]*|[\[{\"'].*", re.DOTALL)
+
+
+def _split_pairs(text: str) -> list[str]:
+    """Split at the commas that are outside quotes, lists and tables and followed by
+    ``key=`` (so lists, tables and strings keep their commas)."""
+    parts, depth, quote, start = [], 0, "", 0
+    i = 0
+    while i < len(text):
+        ch = text[i]
+        if quote:
+            if ch == "\\" and quote == '"':
+                i += 1  # an escaped character
+            elif ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+        elif ch == "," and depth == 0 and _KEY.match(text, i + 1):
+            parts.append(text[start:i])
+            start = i + 1
+        i += 1
+    parts.append(text[start:])
+    return parts
 
 
 def _parse_value(key: str, raw: str, flag: str) -> Any:
@@ -107,20 +134,21 @@ def _parse_value(key: str, raw: str, flag: str) -> Any:
         raise RiskrlValueError(
             f"{flag}: {key}={raw} is not a value: TOML (config.toml) has no null. Leave {key} "
             "out to use its default.")
-    if not _BARE_WORD.fullmatch(raw):
+    if not raw or _BROKEN_LITERAL.fullmatch(raw):
         raise RiskrlValueError(
             f"{flag}: the value of {key!r} is not valid TOML: {raw!r}. Write numbers as 3 or "
-            f"0.5, booleans as true/false, lists as [1, 2], strings as \"...\" (a bare word "
-            "such as random is a string too).")
+            f"0.5, booleans as true/false, lists as [1, 2], tables as {{k = 1}}, strings as "
+            "\"...\" (other unquoted text, such as random or ./data/x.csv, is a string too).")
     return raw
 
 
 def _parse_kwargs(text: str | None, flag: str) -> dict[str, Any]:
     """A JSON object, or ``key=value,key=value`` with TOML values (see :data:`KWARGS_RULE`).
 
-    ``stationary=False`` is the boolean False (not the truthy string ``"False"``); a bare
-    word such as ``random`` or ``cvar:0.1`` is a string; ``x=None`` and values that look
-    like a broken literal (``1.2.3``, ``[1, 2``, ``"abc``) raise, naming the key.
+    ``stationary=False`` is the boolean False (not the truthy string ``"False"``); other
+    unquoted text such as ``random``, ``cvar:0.1`` or ``./data/x.csv`` is a string; commas
+    inside quotes, lists and tables do not split pairs; ``x=None`` and values that look like
+    a broken literal (``1.2.3``, ``[1, 2``, ``"abc``) raise, naming the key.
     """
     if text is None or not text.strip():
         return {}
@@ -134,7 +162,7 @@ def _parse_kwargs(text: str | None, flag: str) -> dict[str, Any]:
             raise RiskrlValueError(f"{flag} must be a JSON object. Got {text!r}.")
         return value
     out: dict[str, Any] = {}
-    for part in _PAIR_SPLIT.split(text):
+    for part in _split_pairs(text):
         key, sep, raw = part.partition("=")
         key = key.strip()
         if not sep or not key:

@@ -60,3 +60,18 @@ def test_parquet(tmp_path):
     frame = pd.DataFrame({"a": [1, 2], "b": [0.5, 1.5]})
     path = write_parquet(tmp_path / "r.parquet", frame)
     pd.testing.assert_frame_equal(pd.read_parquet(path), frame)
+
+
+def test_npz_keys_that_are_savez_arguments_and_object_fields(tmp_path):
+    """np.savez took a key 'allow_pickle' as its own flag (the array vanished) and pickled a
+    structured dtype with an object field; neither may happen."""
+    import numpy as np
+
+    from riskrl._io import read_npz, write_npz
+
+    path = tmp_path / "a.npz"
+    write_npz(path, {"allow_pickle": np.arange(3), "file": np.ones(2)})
+    got = read_npz(path)
+    assert sorted(got) == ["allow_pickle", "file"] and got["allow_pickle"].tolist() == [0, 1, 2]
+    with pytest.raises(TypeError, match=r"holds Python objects and needs pickle"):
+        write_npz(path, {"s": np.zeros(2, dtype=[("a", object)])})

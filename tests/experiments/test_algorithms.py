@@ -411,3 +411,17 @@ def test_deep_pbrl_is_evaluated_on_the_horizon_it_trained_on():
     with pytest.raises(InvalidParameterError, match=r"env_kwargs.horizon = 50 .* horizon 20 .*"
                                                     r"algo_kwargs.horizon = 50"):
         build_agent(bad)
+
+
+def test_a_plug_ins_horizon_parameter_does_not_set_the_envs():
+    """Only agents declaring sets_env_horizon (DeepPbRL) impose their horizon on the env: a
+    plug-in's 'horizon' may be a lookahead depth."""
+    from riskrl.agents import DeepPbRL
+    from riskrl.experiments.algorithms import agent_horizon
+
+    class Lookahead:
+        def __init__(self, env, horizon=3):
+            self.env, self.horizon = env, horizon
+
+    assert agent_horizon(Lookahead, {}) is None and agent_horizon(Lookahead, {"horizon": 5}) is None
+    assert agent_horizon(DeepPbRL, {"horizon": 20}) == 20

@@ -249,6 +249,8 @@ def test_risk_label():
     ({"solver": "nystorm"}, InvalidParameterError, r"'config' of .*'solver' parameter of RAUCB"),
     ({"length_scale": 0.0}, InvalidParameterError, r"'length_scale'"),
     ({"length_scale": float("nan")}, InvalidParameterError, r"'length_scale'"),
+    ({"risks": "cvar:0.1"}, InvalidParameterTypeError, r"'config.risks' .* tuple of risk strings"),
+    ({"kovi": "no"}, InvalidParameterTypeError, r"'config.kovi' .* must be a bool"),
 ])
 def test_bad_config_refused_before_any_work(tmp_path, change, exc, match):
     for module, name in ((nav, "navigation"), (fx, "forex")):
@@ -260,7 +262,9 @@ def test_bad_config_refused_before_any_work(tmp_path, change, exc, match):
                                                         r"ForexConfig or None\. Got dict"):
         fx.reproduce(tmp_path / "out", config={"n_episodes": 3}, progress=False)
     assert not (tmp_path / "out").exists()
-    cfg = dataclasses.replace(nav.QUICK, random_start=2.0)
-    with pytest.raises(InvalidParameterError, match=r"'config.random_start'"):
-        nav.reproduce(tmp_path / "out", config=cfg, progress=False)
+    for change, match in (({"random_start": 2.0}, r"'config.random_start'"),
+                          ({"extra_risks": ("var:0.1",)}, r"'config.extra_risks' .* coherent")):
+        with pytest.raises(InvalidParameterError, match=match):
+            nav.reproduce(tmp_path / "out", config=dataclasses.replace(nav.QUICK, **change),
+                          progress=False)
     assert not (tmp_path / "out").exists()

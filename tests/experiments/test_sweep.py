@@ -379,7 +379,7 @@ def test_resume_with_other_code_warns_and_keeps_the_history(tmp_path):
     out = tmp_path / "run"
     frame = run_sweep(cfg, out, workers=1, quiet=True)
     meta = json.loads((out / "meta.json").read_text())
-    assert [set(h) for h in meta["code_history"]] == [{"riskrl_version", "git_revision", "since"}]
+    assert [set(h) for h in meta["code_history"]] == [{"riskrl_version", "code_tree", "since"}]
     meta["code_history"][0]["riskrl_version"] = "0.0.1"  # as if an older riskrl ran it
     (out / "meta.json").write_text(json.dumps(meta))
     with pytest.warns(RuntimeWarning, match=r"computed by riskrl 0\.0\.1 .* Finished cells are reused"):
@@ -390,3 +390,42 @@ def test_resume_with_other_code_warns_and_keeps_the_history(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the same code again: silent
         run_sweep(cfg, out, workers=1, quiet=True)
+
+
+def test_evaluate_uses_the_saved_teacher_weights(tmp_path):
+    """riskrl evaluate scores a preference learner with the w* it trained with (saved as
+    agents/<cell>/teacher.json), not with w* rebuilt from the config by today's rule."""
+    if "ra-pbrl" not in ALGOS:
+        pytest.skip("ra-pbrl missing")
+    out = tmp_path / "run"
+    config = {**CONFIG, "algo": "ra-pbrl", "seed": 0, "risk": "cvar:0.5", "episodes": 4,
+              "eval_episodes": 0}
+    run_sweep(config, out, workers=1, quiet=True)
+    (cell,) = expand_grid(resolve_config(config))
+    path = out / "agents" / cell["cell_id"] / "teacher.json"
+    w = json.loads(path.read_text())["w_star"]
+    env, agent, kw = build_agent(cell)
+    env.close()
+    assert w == kw["teacher"].w_star.tolist()
+    base = evaluate_run(out, n_episodes=5, write=False)
+    path.write_text(json.dumps({"w_star": [2.0 * x for x in w]}))  # as if trained with 2 w*
+    doubled = evaluate_run(out, n_episodes=5, write=False)
+    assert doubled["mean"].iloc[0] == pytest.approx(2.0 * base["mean"].iloc[0], rel=1e-12)
+    path.unlink()  # a run saved before the file existed: rebuilt from the config, with a warning
+    with pytest.warns(RuntimeWarning, match=r"no teacher.json .* rebuilt from the cell's config"):
+        again = evaluate_run(out, n_episodes=5, write=False)
+    assert again["mean"].iloc[0] == pytest.approx(base["mean"].iloc[0], rel=1e-12)
+
+
+def test_stale_evaluation_of_an_agent_that_sets_the_horizon(tmp_path):
+    """DeepPbRL's evaluations from before it was evaluated on its own horizon ran the env's
+    (longer) episodes: without a reward column they are stale, as PbRL ones are."""
+    out = tmp_path / "run"
+    (out / "cells").mkdir(parents=True)
+    cell = {"algo": "deep-pbrl", "cell_id": "abc", "algo_kwargs": {"horizon": 7}}
+    old = pd.DataFrame({"algo": ["deep-pbrl"], "eval_episode": [0], "return": [1.0]})
+    _rundir.write_parquet(out / "cells" / "abc.eval.parquet", old)
+    assert _rundir.stale_evaluation(out, cell)
+    assert not _rundir.stale_evaluation(out, {**cell, "algo": STANDIN})
+    _rundir.write_parquet(out / "cells" / "abc.eval.parquet", old.assign(reward="env"))
+    assert not _rundir.stale_evaluation(out, cell)

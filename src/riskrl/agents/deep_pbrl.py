@@ -216,6 +216,8 @@ class DeepPbRL(BaseAgent):
         "env_kwargs": [InstanceOf(dict), NoneOk],
         "seed": [Interval(Integral, 0, None)],
     }
+    #: The runner builds its env with this agent's ``horizon`` (and evaluates that long).
+    sets_env_horizon: ClassVar[bool] = True
     _state_attributes: ClassVar[tuple[str, ...]] = (
         "policy_mean_", "adam_m_", "adam_v_", "obs_mean_", "obs_var_", "obs_count_",
         "pref_x1_", "pref_x2_", "pref_labels_", "iteration_",

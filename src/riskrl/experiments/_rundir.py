@@ -5,7 +5,7 @@
     run_dir/
       config.toml            the resolved config (grid keys as lists, seeds resolved)
       meta.json              riskrl + dependency versions, git revision, python, platform;
-                             code_history: each riskrl version / git revision that ran
+                             code_history: each riskrl version / code tree that ran
                              here (resuming with other code warns: its cells are reused)
       cells/<id>.json        one cell's resolved config       (written first)
       cells/<id>.eval.parquet  its evaluation returns, if any
@@ -72,9 +72,27 @@ def _git_revision() -> dict[str, Any]:
                              text=True, timeout=5, check=True).stdout.strip()
         dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain"],
                                capture_output=True, text=True, timeout=5).stdout.strip()
-        return {"git_revision": rev, "git_dirty": bool(dirty)}
     except (OSError, subprocess.SubprocessError):
-        return {"git_revision": None, "git_dirty": None}
+        return {"git_revision": None, "git_dirty": None, "code_tree": None}
+    return {"git_revision": rev, "git_dirty": bool(dirty), "code_tree": _code_tree(here)}
+
+
+def _code_tree(here: Path) -> str | None:
+    """The git tree hash of the riskrl package itself (``+dirty`` with local edits), or None
+    where the package is not tracked by the repository around it (e.g. a venv inside some
+    other project): unlike HEAD, it changes only when riskrl's code does."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True,
+                              timeout=5)
+
+    try:
+        if git("ls-files", "--error-unmatch", "__init__.py").returncode != 0:
+            return None
+        tree = git("rev-parse", "HEAD:./").stdout.strip()
+        dirty = git("status", "--porcelain", "--", ".").stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (tree + "+dirty" if dirty else tree) or None
 
 
 def _versions() -> dict[str, str | None]:
@@ -136,7 +154,7 @@ def prepare_run_dir(out: Path, config: dict[str, Any], *, force: bool,
     created = old_meta.get("created")
     now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     revision = _git_revision()
-    code = {"riskrl_version": riskrl.__version__, "git_revision": revision["git_revision"]}
+    code = {"riskrl_version": riskrl.__version__, "code_tree": revision["code_tree"]}
     history = list(old_meta.get("code_history", []))
     if old_meta and not history:  # a run directory of before the history was kept
         history = [{k: old_meta.get(k) for k in code} | {"since": created}]
@@ -144,10 +162,11 @@ def prepare_run_dir(out: Path, config: dict[str, Any], *, force: bool,
         if history and finished_cells(out):  # cells of other code are reused, not redone
             warnings.warn(
                 f"Run directory {str(out)!r} holds cells computed by riskrl "
-                f"{history[-1].get('riskrl_version')} (git {history[-1].get('git_revision')}); "
-                f"this is {code['riskrl_version']} (git {code['git_revision']}). Finished cells "
-                "are reused as they are; use another --out to recompute them "
-                "(meta.json's code_history lists the versions).", RuntimeWarning, stacklevel=2)
+                f"{history[-1].get('riskrl_version')} (code tree {history[-1].get('code_tree')}); "
+                f"this is {code['riskrl_version']} (code tree {code['code_tree']}). Finished "
+                "cells are reused as they are (except stale evaluations, which are redone); use "
+                "another --out to recompute them (meta.json's code_history lists the versions).",
+                RuntimeWarning, stacklevel=2)
         history.append(code | {"since": now})
     meta = {
         "riskrl_version": riskrl.__version__,
@@ -199,14 +218,22 @@ def _reward_source(algo: str) -> str | None:
 
 def stale_evaluation(out: Path, cell: dict[str, Any]) -> bool:
     """Whether ``cell``'s stored evaluation predates the ``reward`` column while its agent
-    learns from a teacher: such an evaluation summed the env's rewards, not the teacher's
-    reward r(xi) that the cell trains and measures regret in, so the cell is redone."""
+    learns from a teacher (such an evaluation summed the env's rewards, not the teacher's
+    reward r(xi) that the cell trains and measures regret in) or sets its env's horizon
+    (DeepPbRL: it ran the env's own, longer episodes): then the cell is redone."""
     import pyarrow.parquet as pq
 
     path = Path(out) / "cells" / f"{cell['cell_id']}.eval.parquet"
     if not path.is_file() or "reward" in pq.read_schema(path).names:
         return False
-    return _reward_source(cell["algo"]) == "teacher"
+    if _reward_source(cell["algo"]) == "teacher":
+        return True
+    try:
+        from riskrl.experiments.algorithms import agent_horizon, load_agent_class
+
+        return agent_horizon(load_agent_class(cell["algo"]), cell.get("algo_kwargs")) is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def _conform(frame: Any, cell: dict[str, Any], columns: tuple[str, ...],

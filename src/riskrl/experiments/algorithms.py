@@ -295,9 +295,12 @@ def agent_horizon(cls: type, algo_kwargs: dict[str, Any] | None) -> Any:
     """The episode length an env-based agent imposes on its env, or None.
 
     That is the ``horizon`` argument (``algo_kwargs.horizon``, else its default) of an agent
-    class whose first parameter is the env (not ``model``) and that takes a ``horizon``:
-    DeepPbRL runs riskrl envs with ``horizon = self.horizon``.
+    class that declares ``sets_env_horizon = True``, whose first parameter is the env (not
+    ``model``) and that takes a ``horizon``: DeepPbRL runs its envs for ``self.horizon``
+    steps (riskrl envs get it as their ``horizon``; evaluations stop there on any env).
     """
+    if not getattr(cls, "sets_env_horizon", False):  # opt-in (a plug-in's own 'horizon'
+        return None                                    # may mean something else)
     params = inspect.signature(cls.__init__).parameters
     names = [p for p in params if p != "self"]
     if not names or names[0] == "model" or "horizon" not in params:

@@ -27,6 +27,9 @@ def run_labels(frame: Any) -> Any:
         label = label + " " + frame["env"].astype(str)
     if "episodes" in frame.columns:
         label = label + " episodes=" + frame["episodes"].astype(str)
+    if "reward" in frame.columns and frame["reward"].nunique() > 1:  # two kinds of return
+        label = label + frame["reward"].map({"teacher": " (teacher r(xi))",
+                                             "env": " (env return)"}).fillna("")
     return label
 
 
@@ -162,7 +165,6 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     from riskrl.experiments.algorithms import (
         agent_horizon,
         build_env,
-        cell_teacher,
         load_agent_class,
         reward_source,
         teacher_score,
@@ -189,10 +191,11 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
             agent = cls.load(run_dir / "agents" / cell["cell_id"],
                              model if first == "model" else env)
             reward = reward_source(cell["algo"])
-            score = (teacher_score(cell_teacher(cell, agent, model)) if reward == "teacher"
-                     else None)
+            score = (teacher_score(_saved_teacher(run_dir, cell, agent, model))
+                     if reward == "teacher" else None)
             returns = evaluate_policy(env, agent.act, n_episodes, seed=seed,
-                                      trajectory_score=score)
+                                      trajectory_score=score,
+                                      max_steps=agent_horizon(cls, cell.get("algo_kwargs")))
         finally:
             env.close()
         keys = {k: cell[k] for k in ("algo", "env", "risk", "seed", *cell.get("grid_axes", ()))}
@@ -206,6 +209,28 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
         atomic_write_bytes(run_dir / "evaluate_summary.csv",
                            summary.to_csv(index=False).encode())
     return summary
+
+
+def _saved_teacher(run_dir: Path, cell: dict[str, Any], agent: Any, model: Any) -> Any:
+    """The cell's teacher with the w* it was trained with (``agents/<cell>/teacher.json``);
+    for a run saved before that file existed, rebuilt from the config, with a warning (the
+    rule of ``w_star = "auto"`` may have changed since)."""
+    import warnings
+
+    from riskrl._io import read_json
+    from riskrl.experiments.algorithms import cell_teacher
+    from riskrl.experiments.runner import TEACHER_FILE
+
+    path = run_dir / "agents" / cell["cell_id"] / TEACHER_FILE
+    if path.is_file():
+        kwargs = {**(cell.get("teacher_kwargs") or {}), "w_star": read_json(path)["w_star"]}
+        return cell_teacher({**cell, "teacher_kwargs": kwargs}, agent, model)
+    warnings.warn(
+        f"{str(path.parent)!r} has no {TEACHER_FILE} (saved by an older riskrl): its teacher's "
+        "w* is rebuilt from the cell's config, which may differ from the one it trained with "
+        "if w_star's default rule changed. Rerun the cell to be sure.", RuntimeWarning,
+        stacklevel=3)
+    return cell_teacher(cell, agent, model)
 
 
 def _init_params(cls: type) -> list[str]:

@@ -10,6 +10,7 @@ the driver writes everything.
 from __future__ import annotations
 
 import inspect
+import json
 import os
 import tempfile
 import time
@@ -31,6 +32,11 @@ RESULT_COLUMNS = ("algo", "env", "risk", "seed", "episode", "return", "reward", 
 #: learned policy's ``return`` per evaluation episode, in the same reward as the training
 #: ``return`` of its cell (column ``reward``).
 EVAL_COLUMNS = ("algo", "env", "risk", "seed", "eval_episode", "return", "reward")
+
+
+#: Beside a saved preference learner (``agents/<cell>/``): the teacher's true weights w*, so
+#: that ``riskrl evaluate`` scores in the reward the agent was trained and measured in.
+TEACHER_FILE = "teacher.json"
 
 
 @dataclass
@@ -133,7 +139,12 @@ def execute_cell(cell: dict[str, Any], progress: bool = False) -> CellResult:
     """
     import pandas as pd
 
-    from riskrl.experiments.algorithms import STREAMS, build_agent, teacher_score
+    from riskrl.experiments.algorithms import (
+        STREAMS,
+        agent_horizon,
+        build_agent,
+        teacher_score,
+    )
     from riskrl.experiments.evaluation import evaluate_policy
 
     start = time.perf_counter()
@@ -148,12 +159,17 @@ def execute_cell(cell: dict[str, Any], progress: bool = False) -> CellResult:
         if n_eval > 0:
             seed = np.random.SeedSequence(int(cell["seed"]), spawn_key=(STREAMS["evaluation"],))
             score = None if teacher is None else teacher_score(teacher)
-            returns = evaluate_policy(env, agent.act, n_eval, seed=seed, trajectory_score=score)
+            returns = evaluate_policy(env, agent.act, n_eval, seed=seed, trajectory_score=score,
+                                      max_steps=agent_horizon(type(agent),
+                                                              cell.get("algo_kwargs")))
             data = _labels(cell, n_eval)
             data.update({"eval_episode": np.arange(n_eval, dtype=np.int64), "return": returns,
                          "reward": np.full(n_eval, reward, dtype=object)})
             eval_frame = pd.DataFrame(_axes(cell, data, n_eval))
         files = _agent_files(agent) if cell.get("save_agent", True) else None
+        if files is not None and teacher is not None:  # riskrl evaluate scores with this w*
+            files[TEACHER_FILE] = json.dumps(
+                {"w_star": np.asarray(teacher.w_star, dtype=np.float64).tolist()}).encode()
     finally:
         env.close()
     return CellResult(frame, eval_frame, files, time.perf_counter() - start)

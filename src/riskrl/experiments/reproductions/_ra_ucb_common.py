@@ -238,20 +238,30 @@ def check_config(cfg: Any, config_cls: type, owner: str) -> None:
         raise InvalidParameterError(
             f"The 'config.paper_eval' parameter of {owner} is a prefix of the n_eval = "
             f"{cfg.n_eval} evaluation episodes: it must be <= n_eval. Got {cfg.paper_eval}.")
-    risks = [*cfg.risks, *getattr(cfg, "extra_risks", ())]
-    if not cfg.risks:
-        raise InvalidParameterError(
-            f"The 'config.risks' parameter of {owner} must list at least one risk string.")
-    for risk in risks:
-        try:
-            rho = risk_measure(risk)
-        except (ValueError, TypeError) as exc:
+    for field in ("risks", "extra_risks"):
+        if field not in names:
+            continue
+        listed = getattr(cfg, field)
+        if isinstance(listed, str) or not isinstance(listed, tuple | list):
+            raise InvalidParameterTypeError(
+                f"The 'config.{field}' parameter of {owner} must be a tuple of risk strings "
+                f"such as ('cvar:0.1',). Got {listed!r}.")
+        if field == "risks" and not listed:
             raise InvalidParameterError(
-                f"The 'config.risks' parameter of {owner}: {exc}") from None
-        if not rho.is_coherent:  # (RAUCB refuses them: fail before any work)
-            raise InvalidParameterError(
-                f"The 'config.risks' parameter of {owner} must list coherent risk measures "
-                f"(RA-UCB's theory). Got {risk!r}.")
+                f"The 'config.risks' parameter of {owner} must list at least one risk string.")
+        for risk in listed:
+            try:
+                rho = risk_measure(risk)
+            except (ValueError, TypeError) as exc:
+                raise InvalidParameterError(
+                    f"The 'config.{field}' parameter of {owner}: {exc}") from None
+            if not rho.is_coherent:  # (RAUCB refuses them: fail before any work)
+                raise InvalidParameterError(
+                    f"The 'config.{field}' parameter of {owner} must list coherent risk "
+                    f"measures (RA-UCB's theory). Got {risk!r}.")
+    if "kovi" in names and not isinstance(cfg.kovi, bool):
+        raise InvalidParameterTypeError(
+            f"The 'config.kovi' parameter of {owner} must be a bool. Got {cfg.kovi!r}.")
     # RA-UCB's own hyper-parameters, against its constraint table (no env needed)
     from riskrl._validation import validate_params
     from riskrl.agents import RAUCB
