@@ -96,6 +96,22 @@ class ActsBeforeLearn(Good):
         return 0
 
 
+class VagueMessages(Good):
+    """Its errors do not name the parameter: 'scale' is not in "a number is needed"."""
+
+    def _validate_params(self):
+        try:
+            super()._validate_params()
+        except (ValueError, TypeError):
+            raise ValueError("a number is needed (the scale of things)") from None
+
+
+class FractionalActions(Good):
+    def act(self, observation, step):
+        super().act(observation, step)  # (raises before learn)
+        return 0.5  # not an element of Discrete(4)
+
+
 class NeedsTeacher(Good):
     """Learns only from a teacher, as the preference learners do: learn(n, teacher)."""
 
@@ -121,6 +137,9 @@ def test_good_agent_passes():
     (LosesState, r"save_load.*acts differently"),
     (ActsBeforeLearn, r"not_fitted"),
     (CopiesInInit, r"parameters.*did not store 'scale'"),
+    # the name check was a substring test: "scale" is in "(the scale of things)"
+    (VagueMessages, r"invalid_parameters.*does not name 'scale'"),
+    (FractionalActions, r"learn.*actions outside Discrete\(4\): \[0.5"),
 ])
 def test_broken_agents_are_caught(cls, check):
     with pytest.raises(AssertionError, match=check):
@@ -158,3 +177,24 @@ def test_make_teacher_is_passed_to_every_learn():
     assert len({id(a) for a in seen}) == len(seen)  # one call per learn, with that agent
     with pytest.raises(AssertionError, match="invalid_parameters"):  # learn(n) alone fails
         check_agent(_make(NeedsTeacher), SyntheticMDP(horizon=3))
+
+
+def test_actions_are_checked_against_the_envs_space():
+    """Discrete(4, start=1): action 4 is valid (the old check [0, n) refused it), 0 is not."""
+    import gymnasium
+
+    class Shifted(SyntheticMDP):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.action_space = gymnasium.spaces.Discrete(4, start=1)
+
+        def step(self, action):
+            return super().step(int(action) - 1)
+
+    class ActsFour(Good):
+        def act(self, observation, step):
+            return 4
+
+    check_agent(_make(ActsFour), Shifted(horizon=3), checks="learn")  # a str: one check
+    with pytest.raises(AssertionError, match=r"learn.*outside Discrete\(4, start=1\): \[0"):
+        check_agent(_make(ActsBeforeLearn), Shifted(horizon=3), checks=("learn",))

@@ -97,3 +97,15 @@ class CrashOnceStandIn(TabularStandIn):
             open(self.marker, "w").close()
             os._exit(1)
         return super().learn(n_episodes, progress)
+
+
+class CrashSeedZeroStandIn(TabularStandIn):
+    """Kills its worker process every time it learns with seed 0 (a cell that always
+    crashes); learns like TabularStandIn otherwise."""
+
+    def learn(self, n_episodes: int, progress: bool = False) -> History:
+        import os
+
+        if self.seed == 0:
+            os._exit(1)
+        return super().learn(n_episodes, progress)

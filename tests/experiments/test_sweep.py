@@ -429,3 +429,17 @@ def test_stale_evaluation_of_an_agent_that_sets_the_horizon(tmp_path):
     assert not _rundir.stale_evaluation(out, {**cell, "algo": STANDIN})
     _rundir.write_parquet(out / "cells" / "abc.eval.parquet", old.assign(reward="env"))
     assert not _rundir.stale_evaluation(out, cell)
+
+
+def test_a_cell_that_always_crashes_fails_alone(tmp_path):
+    """A dead worker breaks every pending future of its pool: the local backend used to
+    retry them together, so one crashing cell failed every unfinished cell, on every rerun.
+    Now the cells a crash took down run again one per process, as Ray runs them."""
+    from riskrl.experiments.sweep import SweepError
+
+    config = {**CONFIG, "algo": "standin_agent:CrashSeedZeroStandIn", "risk": "cvar:0.1",
+              "seed": [0, 1, 2, 3], "eval_episodes": 0}
+    out = tmp_path / "run"
+    with pytest.raises(SweepError, match=r"1 of 4 cells failed.*seed=0.*crashed 1 times"):
+        run_sweep(config, out, workers=2, max_retries=1, quiet=True)
+    assert len(list((out / "cells").glob("*[0-9a-f].parquet"))) == 3

@@ -161,6 +161,8 @@ def check_agent(
     """
     all_checks = ("parameters", "invalid_parameters", "not_fitted", "learn", "determinism",
                   "save_load")
+    if isinstance(checks, str):  # (a bare string would be split into its characters)
+        checks = (checks,)
     todo = set(all_checks if checks is None else checks)
     unknown = todo - set(all_checks)
     if unknown:
@@ -197,7 +199,7 @@ def check_agent(
                 try:
                     learn(broken, 1)
                 except (ValueError, TypeError) as exc:
-                    if repr(key) not in str(exc) and key not in str(exc):
+                    if repr(key) not in str(exc):  # the quoted name: 'nu', not "number"
                         _fail(name, "invalid_parameters",
                               f"{key}={bad!r} raised, but the message does not name {key!r}: {exc}")
                     continue
@@ -223,10 +225,19 @@ def check_agent(
         if np.any(np.diff(np.asarray(hist_a.wall_time)) < 0):
             _fail(name, "learn", "wall_time decreases.")
         space = getattr(env_or_model, "action_space", None)
-        n_act = getattr(space, "n", None) or getattr(
-            getattr(env_or_model, "unwrapped", env_or_model), "n_actions", None)
-        if n_act is not None and not all(0 <= x < int(n_act) for x in acts_a):
-            _fail(name, "learn", f"act() returned actions outside [0, {n_act}): {acts_a}.")
+        if space is not None:  # a Gymnasium env: its own space decides (Box, Discrete(start))
+            raw = [a.act(o, h) for o, h in probes]
+            bad = [x for x in raw if not space.contains(
+                np.asarray(x, dtype=space.dtype) if isinstance(x, list | np.ndarray) else x)]
+            if bad:
+                _fail(name, "learn", f"act() returned actions outside {space}: {bad}.")
+        else:  # a tabular model: ints in [0, n_actions)
+            n_act = getattr(env_or_model, "n_actions", None)
+            if n_act is not None and not all(
+                    isinstance(x, int) and not isinstance(x, bool) and 0 <= x < int(n_act)
+                    for x in acts_a):
+                _fail(name, "learn", f"act() returned actions that are not ints in "
+                                     f"[0, {n_act}): {acts_a}.")
     if "determinism" in todo:
         b = make_agent(env_or_model, seeds[0])
         hist_b = learn(b, n_episodes)

@@ -76,35 +76,46 @@ def _run_local(todo: list[dict], workers: int, max_retries: int, start_method: s
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     for k in _THREAD_VARS:
         os.environ.setdefault(k, "1")
-    remaining, attempt = list(todo), 0
+    context = mp.get_context(start_method)
+
+    def run_pool(cells: list[dict], n_workers: int) -> list[dict]:
+        """Run ``cells`` in one pool; return those lost to a broken pool (a dead worker
+        breaks every pending future of its pool, whichever cell killed it)."""
+        broken: list[dict] = []
+        pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=context,
+                                   initializer=_worker_init, initargs=(os.getpid(),))
+        try:
+            futures = {pool.submit(execute_cell, cell): cell for cell in cells}
+            for fut in as_completed(futures):
+                cell = futures[fut]
+                try:
+                    result = fut.result()
+                except BrokenProcessPool:
+                    broken.append(cell)
+                except Exception as exc:
+                    on_error(cell, exc)
+                else:
+                    on_result(cell, result)
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+        return broken
+
     try:
-        while remaining:
-            broken: list[dict] = []
-            pool = ProcessPoolExecutor(max_workers=min(workers, len(remaining)),
-                                       mp_context=mp.get_context(start_method),
-                                       initializer=_worker_init, initargs=(os.getpid(),))
-            try:
-                futures = {pool.submit(execute_cell, cell): cell for cell in remaining}
-                for fut in as_completed(futures):
-                    cell = futures[fut]
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
-                        broken.append(cell)
-                    except Exception as exc:
-                        on_error(cell, exc)
-                    else:
-                        on_result(cell, result)
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            pool.shutdown(wait=True)
-            attempt += 1
-            if broken and attempt > max_retries:
-                for cell in broken:
-                    on_error(cell, RuntimeError(f"worker crashed {attempt} times"))
-                break
-            remaining = broken
+        # All cells share one pool. A crash there cannot be pinned on one cell, so the cells
+        # it took down run again one per process: only a cell that kills its own worker
+        # max_retries times fails (as with Ray, where a task dies alone).
+        broken = run_pool(list(todo), min(workers, len(todo)))
+        for cell in broken:
+            crashes = 0
+            while crashes < max_retries and run_pool([cell], 1):
+                crashes += 1
+            if crashes == max_retries and max_retries > 0:
+                on_error(cell, RuntimeError(
+                    f"worker crashed {crashes} times running this cell alone"))
+            elif max_retries == 0:
+                on_error(cell, RuntimeError("worker crashed (max_retries = 0)"))
     finally:
         for k, v in saved.items():
             if v is None:
