@@ -54,3 +54,44 @@ def test_bad_input(tmp_path, call, match):
     with pytest.raises(InvalidParameterError, match=match):
         call(tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+def test_one_episode_curve_is_drawn(tmp_path):
+    """A line through one point draws nothing: one episode gets a marker and a 95% bar."""
+    from riskrl.experiments.plotting import plot_learning_curves
+
+    captured = {}
+    import riskrl.experiments.plotting as plotting
+
+    real = plotting._save
+
+    def spy(fig, path):
+        ax = fig.axes[0]
+        captured["markers"] = [line.get_marker() for line in ax.lines]
+        captured["bars"] = len(ax.containers)
+        return real(fig, path)
+
+    plotting._save = spy
+    try:
+        plot_learning_curves({"a": [[1.0], [2.0], [3.0]]}, tmp_path / "c.png")
+    finally:
+        plotting._save = real
+    assert "o" in captured["markers"] and captured["bars"] == 1
+
+
+def test_regret_of_unequal_or_partly_unknown_seeds_stays_aligned():
+    """_per_seed took values by position and cut seeds to the shortest: a NaN regret in
+    episode 1 of seed 0 dropped that row and shifted its later episodes left."""
+    import pandas as pd
+
+    from riskrl.experiments.report import _per_seed
+
+    frame = pd.DataFrame({"algo": "a", "env": "e", "risk": "cvar:0.1", "seed": [0] * 4 + [1] * 4,
+                          "episode": [0, 1, 2, 3] * 2,
+                          "regret": [1.0, np.nan, 3.0, 4.0, 10.0, 20.0, 30.0, 40.0]})
+    with pytest.warns(RuntimeWarning, match=r"first 1 of 4 episodes"):
+        got = _per_seed(frame, "regret")
+    np.testing.assert_array_equal(got["a cvar:0.1"], [[1.0], [10.0]])
+    full = frame.assign(regret=frame["regret"].fillna(2.0))
+    np.testing.assert_array_equal(_per_seed(full, "regret")["a cvar:0.1"],
+                                  [[1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0]])

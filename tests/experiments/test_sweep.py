@@ -286,9 +286,9 @@ def test_plot_histogram_keeps_every_cell_of_an_episodes_axis(tmp_path, monkeypat
     seen = _histograms(monkeypatch)
     plot_run(out)
     label = f"{STANDIN} cvar:0.2 episodes="
-    # the second half of each cell: episodes 0-1 of the 2-episode cell, 4-9 of the other
-    assert {k: len(v) for k, v in seen["hist"].items()} == {label + "2": 2, label + "10": 6}
-    tail = frame[(frame.episodes == 10) & (frame.episode >= 4)]["return"].to_numpy()
+    # the second half of each cell (0-based): episode 1 of the 2-episode cell, 5-9 of the other
+    assert {k: len(v) for k, v in seen["hist"].items()} == {label + "2": 1, label + "10": 5}
+    tail = frame[(frame.episodes == 10) & (frame.episode >= 5)]["return"].to_numpy()
     np.testing.assert_array_equal(seen["hist"][label + "10"], tail)
 
 
@@ -305,7 +305,7 @@ def test_force_rerun_drops_stale_evaluate_files(tmp_path, monkeypatch):
     plot_run(out)
     assert "training returns, second half" in seen["title"]
     (returns,) = seen["hist"].values()
-    np.testing.assert_array_equal(returns, frame[frame.episode >= 2]["return"].to_numpy())
+    np.testing.assert_array_equal(returns, frame[frame.episode >= 3]["return"].to_numpy())
 
 
 def test_force_onto_a_grid_with_a_new_axis_refills_the_axis_columns(tmp_path):

@@ -132,8 +132,13 @@ def _plot_bands(curves: Mapping[str, Any], path: str | os.PathLike, title: str, 
         else:
             x = np.arange(1, y.shape[1] + 1)
         mean, lo, hi = t_interval(y, 0.95, axis=0)
-        ax.plot(x, mean, color=color, lw=1.8, label=f"{label} (n={y.shape[0]})")
-        if y.shape[0] > 1:
+        one = len(x) == 1  # a line through one point draws nothing: a marker and a bar
+        ax.plot(x, mean, color=color, lw=1.8, label=f"{label} (n={y.shape[0]})",
+                marker="o" if one else None)
+        if y.shape[0] > 1 and one:
+            ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], color=color, capsize=4, lw=0,
+                        elinewidth=1.5)
+        elif y.shape[0] > 1:
             ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

@@ -43,14 +43,25 @@ def cell_columns(frame: Any) -> list[str]:
 
 
 def _per_seed(frame: Any, column: str) -> dict[str, np.ndarray]:
-    """label -> array (n_seeds, n_episodes) of ``column`` (seeds truncated to the shortest)."""
+    """label -> array (n_seeds, n_episodes) of ``column``, aligned on ``episode``: the first
+    episodes for which every seed of the label has a known value (a warning says what is left
+    out: seeds of unequal length, or a value unknown from some episode on)."""
+    import warnings
+
     out = {}
     frame = frame.assign(_label=run_labels(frame))
     for label, grp in frame.groupby("_label", sort=False):
-        rows = [g.sort_values("episode")[column].to_numpy(np.float64)
-                for _, g in grp.groupby("seed", sort=True)]
-        n = min(len(r) for r in rows)
-        out[str(label)] = np.stack([r[:n] for r in rows])
+        table = grp.pivot_table(index="seed", columns="episode", values=column,
+                                aggfunc="first", dropna=False).sort_index(axis=1)
+        values = table.to_numpy(np.float64)
+        gaps = np.isnan(values).any(axis=0)
+        n = int(np.argmax(gaps)) if gaps.any() else values.shape[1]
+        if n < values.shape[1]:
+            warnings.warn(f"{label}: {column!r} is shown for the first {n} of "
+                          f"{values.shape[1]} episodes, those known for every seed.",
+                          RuntimeWarning, stacklevel=3)
+        if n:
+            out[str(label)] = values[:, :n]
     return out
 
 
@@ -99,7 +110,8 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
     paths = []
     env_name = ", ".join(sorted(frame["env"].unique()))
     if frame["regret"].notna().any():
-        known = frame[frame["regret"].notna()]
+        known = frame[frame.groupby(cell_columns(frame))["regret"].transform(
+            lambda r: r.notna().any())]  # the cells with a known regret (all their episodes)
         curves = {k: np.cumsum(v, axis=1) for k, v in _per_seed(known, "regret").items()}
         paths.append(plot_regret_curves(curves, out / "regret_curves.png",
                                         title=f"Cumulative regret on {env_name}"))
@@ -115,7 +127,7 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
             break
     else:
         last = frame.groupby(cell_columns(frame))["episode"].transform("max")
-        ev = frame[frame["episode"] >= last // 2]
+        ev = frame[frame["episode"] >= (last + 1) // 2]  # (0-based episodes)
         title = "training returns, second half"
     ev = ev.assign(_label=run_labels(ev))
     hist = {str(k): g["return"].to_numpy() for k, g in ev.groupby("_label", sort=False)}
