@@ -100,3 +100,17 @@ def test_grid_order_ids_and_algo_kwargs():
     # where a cell is stored (its index) does not change what it computes
     assert cell_id(dict(cells[0], index=99)) == cells[0]["cell_id"]
 
+
+
+def test_equivalent_risk_strings_and_a_lone_root_seed_are_refused():
+    """"cvar:0.1" and "CVaR:0.10" made two cells (two ids) of the same runs; root_seed without
+    n_seeds was ignored in config files (the CLI refused it)."""
+    from riskrl.experiments.config import ConfigError, resolve_config
+
+    base = {"algo": "icvar-rm", "env": "riskrl/TabularMDP-v0"}
+    with pytest.raises(ConfigError, match=r"same measure twice: 'cvar:0.1' and 'CVaR:0.10'"):
+        resolve_config({**base, "risk": ["cvar:0.1", "CVaR:0.10"]})
+    with pytest.raises(ConfigError, match=r"'root_seed' is the root of 'n_seeds'"):
+        resolve_config({**base, "root_seed": 5})
+    assert resolve_config({**base, "root_seed": 0})["seed"] == [0]  # (as config.toml holds it)
+    assert len(resolve_config({**base, "risk": ["cvar:0.1", "cvar:0.2"]})["risk"]) == 2

@@ -132,6 +132,23 @@ def _axis(cfg: dict[str, Any], key: str, source: str, check: Any) -> list:
     return values
 
 
+def _no_equivalent_risks(risks: list[str], source: str) -> None:
+    """Refuse two risk strings of the same measure ("cvar:0.1", "CVaR:0.10"): they would be
+    two cells (two ids) of the same runs."""
+    from riskrl.risk import risk_measure
+
+    seen: dict[Any, str] = {}
+    for risk in risks:
+        try:
+            rho = risk_measure(risk)
+        except (ValueError, TypeError):
+            continue  # (reported by _check_risk)
+        if rho in seen:
+            raise ConfigError(f"{source}: key 'risk' lists the same measure twice: "
+                              f"{seen[rho]!r} and {risk!r} are both {rho!r}.")
+        seen[rho] = risk
+
+
 def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any]:
     """Validate a config mapping and fill defaults: grid keys become lists, seeds resolved.
 
@@ -176,6 +193,7 @@ def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any
     out["risk"] = _axis(cfg, "risk", source, lambda v: isinstance(v, str) and v)
     for risk in out["risk"]:
         _check_risk(risk, source)
+    _no_equivalent_risks(out["risk"], source)
     out["episodes"] = _axis(cfg, "episodes", source, lambda v: _int(v, 1))
     if not _int(cfg["root_seed"], 0):
         raise _fail(source, "root_seed", cfg["root_seed"])
@@ -190,6 +208,10 @@ def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any
         if cfg["seed"] is not None and cfg["seed"] != out["seed"]:
             raise ConfigError(f"{source}: give either 'seed' or 'n_seeds', not both.")
     else:
+        if out["root_seed"] != 0:  # (the CLI refuses --root-seed without --n-seeds too)
+            raise ConfigError(f"{source}: key 'root_seed' is the root of 'n_seeds' seeds; "
+                              "without 'n_seeds' it would be ignored. Give 'n_seeds' or "
+                              "leave 'root_seed' out.")
         seeds = cfg["seed"] if cfg["seed"] is not None else 0
         out["seed"] = [int(s) for s in _axis({"seed": seeds}, "seed", source,
                                              lambda v: _int(v, 0))]
