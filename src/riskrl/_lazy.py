@@ -23,7 +23,9 @@ def lazy_exports(package: str, table: dict[str, str]) -> tuple[Callable[[str], A
         module = importlib.import_module(table[name], package)
         return getattr(module, name)
 
-    def __dir__() -> list[str]:
-        return sorted(table)
+    def __dir__() -> list[str]:  # the lazy names and the module's own (ENV_IDS, ...)
+        import sys
+
+        return sorted(set(table) | set(vars(sys.modules[package])))
 
     return __getattr__, __dir__

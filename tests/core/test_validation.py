@@ -172,3 +172,14 @@ def test_a_str_is_a_wrong_type_where_only_numbers_are_allowed():
         with pytest.raises(InvalidParameterError) as info:
             validate_parameter("alpha", "0.1", constraints, "X")
         assert not isinstance(info.value, TypeError)
+
+
+def test_dir_of_lazy_packages_lists_every_public_name():
+    """__dir__ returned only the lazily loaded names: ENV_IDS and has_weak_simulator, which
+    riskrl.envs defines itself, were missing from dir()."""
+    import riskrl.agents
+    import riskrl.envs
+
+    for module in (riskrl.envs, riskrl.agents):
+        assert set(module.__all__) <= set(dir(module))
+    assert {"ENV_IDS", "has_weak_simulator", "RobotNavigationEnv"} <= set(dir(riskrl.envs))

@@ -295,3 +295,29 @@ def test_bad_inputs(call, err, match):
     model = random_mdp(2, 2, 3, rng=0)
     with pytest.raises(err, match=match):
         call(model, visit_count_embedding(model))
+
+
+def test_history_policy_and_sampling_validate_their_input():
+    """act() truncated step=1.7 and state=True with int(); an action table of -1 was taken
+    (it indexes the last action); sample_trajectories failed on a TrajectoryPlan and on a
+    seed instead of a Generator."""
+    from riskrl.preferences import visit_count_embedding
+
+    model = random_mdp(2, 2, 3, rng=0)
+    emb = visit_count_embedding(model)
+    tree = build_history_tree(emb)
+    plan = nested_trajectory_plan(model, np.ones(emb.dim), emb, 0.5)
+    for bad in ({"step": 1.7}, {"step": True}, {"state": True}, {"state": 1.9}):
+        args = {"state": 0, "step": 0, **bad}
+        with pytest.raises((InvalidParameterError, InvalidParameterTypeError), match=r"HistoryPolicy.act"):
+            plan.policy.act(args["state"], args["step"])
+    with pytest.raises(InvalidParameterError, match=r"actions in \[0, 1\]"):
+        HistoryPolicy.from_markov(tree, np.full((3, 2), -1))
+    s1, a1 = sample_trajectories(model, plan, 5, 0)  # a plan and a seed
+    s2, a2 = sample_trajectories(model, plan.policy, 5, np.random.default_rng(0))
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(a1, a2)
+    with pytest.raises(InvalidParameterError, match=r"'n' parameter of sample_trajectories"):
+        sample_trajectories(model, plan, -1, 0)
+    with pytest.raises(InvalidParameterError, match=r"was built for \(S, A, H\) = \(2, 2, 3\)"):
+        sample_trajectories(random_mdp(3, 2, 3, rng=0), plan, 2, 0)

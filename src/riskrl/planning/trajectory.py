@@ -33,12 +33,18 @@ Oper. Res. 74, 2011.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from numbers import Real
+from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
 
-from riskrl._validation import Interval, validate_parameter
+from riskrl._validation import (
+    Interval,
+    check_random_state,
+    check_state,
+    check_step,
+    validate_parameter,
+)
 from riskrl.envs.tabular import TabularModel, as_tabular_model
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 from riskrl.planning._traj_engine import (
@@ -97,6 +103,10 @@ class HistoryPolicy:
                 a.shape != (tree.n_nodes(h), tree.n_states) for h, a in enumerate(acts)):
             raise InvalidParameterError(
                 "HistoryPolicy needs one (n_h, S) action table per step of the tree.")
+        n_act = tree.n_actions
+        if any(a.size and (a.min() < 0 or a.max() >= n_act) for a in acts):
+            raise InvalidParameterError(  # (-1 would index the last action silently)
+                f"HistoryPolicy's action tables must hold actions in [0, {n_act - 1}].")
         for a in acts:
             a.setflags(write=False)
         self.tree = tree
@@ -143,14 +153,9 @@ class HistoryPolicy:
         return idx
 
     def act(self, state: int, step: int, history: Any = ()) -> int:
-        if not 0 <= int(step) < self.horizon:
-            raise InvalidParameterError(
-                f"The 'step' of HistoryPolicy must be in [0, {self.horizon - 1}]. Got {step!r}.")
-        if not 0 <= int(state) < self.tree.n_states:
-            raise InvalidParameterError(
-                f"The 'state' of HistoryPolicy must be in [0, {self.tree.n_states - 1}]. Got "
-                f"{state!r}.")
-        return int(self.actions[int(step)][self._stat_index(int(step), history), int(state)])
+        step = check_step(step, self.horizon, "HistoryPolicy.act")  # (1.7 or True: refused)
+        state = check_state(state, self.tree.n_states, "HistoryPolicy.act")
+        return int(self.actions[step][self._stat_index(step, history), state])
 
     def __call__(self, step: int, state: int, history: Any = ()) -> int:
         return self.act(state, step, history)
@@ -470,15 +475,32 @@ def relaxed_policy_value(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, w: np
 
 # ------------------------------------------------------------------------------ sampling
 def sample_trajectories(model: TabularModel, policy: HistoryPolicy, n: int,
-                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Draw ``n`` independent episodes of a history policy (vectorised over episodes).
+                        rng: np.random.Generator | int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Draw ``n`` independent episodes of a history policy (vectorised over episodes);
+    ``policy`` may be a TrajectoryPlan, ``rng`` a Generator or a seed.
 
     Returns
     -------
     states : int64 ndarray (n, H + 1)
     actions : int64 ndarray (n, H)
     """
+    owner = "sample_trajectories"
+    model = as_tabular_model(model, owner)
+    if isinstance(policy, TrajectoryPlan):
+        policy = policy.policy
+    if not isinstance(policy, HistoryPolicy):
+        raise InvalidParameterTypeError(
+            f"The 'policy' parameter of {owner} must be a HistoryPolicy or TrajectoryPlan. "
+            f"Got {type(policy).__name__}.")
     tree = policy.tree
+    if (tree.n_states, tree.n_actions, tree.horizon) != (
+            model.n_states, model.n_actions, model.horizon):
+        raise InvalidParameterError(
+            f"The 'policy' of {owner} was built for (S, A, H) = ({tree.n_states}, "
+            f"{tree.n_actions}, {tree.horizon}); the model has ({model.n_states}, "
+            f"{model.n_actions}, {model.horizon}).")
+    validate_parameter("n", n, [Interval(Integral, 1, None)], owner)
+    rng = check_random_state(rng, "rng")
     H = tree.horizon
     states = np.empty((n, H + 1), dtype=np.int64)
     actions = np.empty((n, H), dtype=np.int64)
