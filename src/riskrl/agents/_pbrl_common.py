@@ -185,6 +185,7 @@ class PbRLBase(BaseAgent):
     # --- setup ----------------------------------------------------------------------------
     def _check_embedding(self) -> Any:
         from riskrl.envs.tabular import as_tabular_model
+        from riskrl.planning.trajectory import check_model_dims
         from riskrl.preferences import visit_count_embedding
 
         owner = type(self).__name__
@@ -195,12 +196,7 @@ class PbRLBase(BaseAgent):
                 raise InvalidParameterTypeError(
                     f"The 'embedding' parameter of {owner} must be a riskrl.preferences "
                     f"embedding. Got {type(emb).__name__} instead.")
-        if (emb.n_states, emb.n_actions, emb.horizon) != (
-                model.n_states, model.n_actions, model.horizon):
-            raise InvalidParameterError(
-                f"The 'embedding' of {owner} was built for (S, A, H) = ({emb.n_states}, "
-                f"{emb.n_actions}, {emb.horizon}); the model has ({model.n_states}, "
-                f"{model.n_actions}, {model.horizon}).")
+        check_model_dims(emb, model, "embedding", owner)
         return model, emb
 
     def _validate_all(self) -> None:

@@ -233,6 +233,16 @@ def _check_alpha(alpha: Any, owner: str) -> float:
     return float(alpha)
 
 
+def check_model_dims(obj: Any, model: TabularModel, name: str, owner: str) -> None:
+    """``obj`` (an embedding or a history tree) has the model's (S, A, H), else an error
+    naming ``name``."""
+    dims = (obj.n_states, obj.n_actions, obj.horizon)
+    if dims != (model.n_states, model.n_actions, model.horizon):
+        raise InvalidParameterError(
+            f"The {name!r} of {owner} was built for (S, A, H) = {dims}; the model has "
+            f"({model.n_states}, {model.n_actions}, {model.horizon}).")
+
+
 def _setup(model: Any, w: Any, embedding: Any, owner: str):
     model = as_tabular_model(model, owner)
     for attr in ("dim", "stat_dim", "update", "features"):
@@ -240,12 +250,7 @@ def _setup(model: Any, w: Any, embedding: Any, owner: str):
             raise InvalidParameterTypeError(
                 f"The 'embedding' parameter of {owner} must be a riskrl.preferences embedding "
                 f"(with dim, stat_dim, update, features). Got {type(embedding).__name__}.")
-    if (embedding.n_states, embedding.n_actions, embedding.horizon) != (
-            model.n_states, model.n_actions, model.horizon):
-        raise InvalidParameterError(
-            f"The 'embedding' of {owner} was built for (S, A, H) = ({embedding.n_states}, "
-            f"{embedding.n_actions}, {embedding.horizon}) but the model has ({model.n_states}, "
-            f"{model.n_actions}, {model.horizon}).")
+    check_model_dims(embedding, model, "embedding", owner)
     w = np.asarray(w, dtype=np.float64)
     if w.ndim != 1 or w.shape[0] != embedding.dim or not np.all(np.isfinite(w)):
         raise InvalidParameterError(
@@ -493,12 +498,7 @@ def sample_trajectories(model: TabularModel, policy: HistoryPolicy, n: int,
             f"The 'policy' parameter of {owner} must be a HistoryPolicy or TrajectoryPlan. "
             f"Got {type(policy).__name__}.")
     tree = policy.tree
-    if (tree.n_states, tree.n_actions, tree.horizon) != (
-            model.n_states, model.n_actions, model.horizon):
-        raise InvalidParameterError(
-            f"The 'policy' of {owner} was built for (S, A, H) = ({tree.n_states}, "
-            f"{tree.n_actions}, {tree.horizon}); the model has ({model.n_states}, "
-            f"{model.n_actions}, {model.horizon}).")
+    check_model_dims(tree, model, "policy", owner)
     validate_parameter("n", n, [Interval(Integral, 1, None)], owner)
     rng = check_random_state(rng, "rng")
     H = tree.horizon
