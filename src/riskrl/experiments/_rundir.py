@@ -210,10 +210,7 @@ def _reward_source(algo: str) -> str | None:
     """What the returns of ``algo`` measure, or None if its class cannot be imported here."""
     from riskrl.experiments.algorithms import reward_source
 
-    try:
-        return reward_source(algo)
-    except (ImportError, ValueError):
-        return None
+    return reward_source(algo, unknown=None)
 
 
 def stale_evaluation(out: Path, cell: dict[str, Any]) -> bool:

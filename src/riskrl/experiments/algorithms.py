@@ -522,10 +522,16 @@ def cell_teacher(cell: dict[str, Any], agent: Any, model: Any) -> Any:
     return build_teacher(model, embedding, int(cell["seed"]), teacher_kwargs)
 
 
-def reward_source(algo: str) -> str:
+def reward_source(algo: str, unknown: Any = ...) -> Any:
     """``"teacher"`` if algorithm ``algo`` learns from a teacher (its ``learn`` takes one),
-    else ``"env"``: what its ``return`` columns measure (:data:`REWARD_SOURCES`)."""
-    cls = load_agent_class(algo)
+    else ``"env"``: what its ``return`` columns measure (:data:`REWARD_SOURCES`). If the
+    class cannot be loaded, the error, or ``unknown`` where one is given."""
+    try:
+        cls = load_agent_class(algo)
+    except (ImportError, ValueError, TypeError):
+        if unknown is ...:
+            raise
+        return unknown
     return "teacher" if "teacher" in inspect.signature(cls.learn).parameters else "env"
 
 
@@ -558,14 +564,9 @@ def check_cells(cells: list[dict[str, Any]], source: str = "config") -> None:
 
     from riskrl.experiments.config import ConfigError
 
-    def learns_from_teacher(algo: str) -> bool:
-        try:
-            return reward_source(algo) == "teacher"
-        except (ValueError, TypeError, ImportError):  # reported with its cell below
-            return True
-
-    if any(cell.get("teacher_kwargs") for cell in cells) and not any(
-            learns_from_teacher(cell["algo"]) for cell in cells):
+    # (an algorithm that cannot be loaded counts as a teacher's: its error comes below)
+    with_teacher = [reward_source(c["algo"], unknown="teacher") == "teacher" for c in cells]
+    if any(cell.get("teacher_kwargs") for cell in cells) and not any(with_teacher):
         algos = sorted({str(cell["algo"]) for cell in cells})
         raise ConfigError(
             f"{source}: teacher_kwargs are given but no algorithm of the grid ({', '.join(algos)}) "
