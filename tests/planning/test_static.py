@@ -79,7 +79,10 @@ def test_history_dependence_strictly_helps_as_derived():
     plan = static_cvar_plan(model, 0.75)
     assert best_markov == pytest.approx(2 / 3) and plan.value == pytest.approx(5 / 6)
     assert plan.budget == pytest.approx(2.0)
-    assert plan.act(3, 2, 2.0) == 0 and plan.act(3, 2, 0.0) == 1
+    # a float is the remaining budget b - accumulated: 2 - 2 after the lucky branch (safe),
+    # 2 - 0 after the unlucky one (gamble)
+    assert plan.act(3, 2, plan.budget - 2.0) == 0 and plan.act(3, 2, plan.budget) == 1
+    assert plan.act(3, 2, [(0, 0, 0.0), (1, 0, 2.0)]) == 0 and plan.act(3, 2, 0.0) == 0
     assert _brute.brute_static_cvar(model, 0.75)[0] == pytest.approx(5 / 6)
 
 
@@ -93,7 +96,8 @@ def test_alpha_one_is_the_mean_optimum():
 def test_risky_shortcut_static_optima_as_documented():
     m = risky_shortcut()
     plan = static_cvar_plan(m, 0.1)
-    assert plan.value == pytest.approx(1.0) and plan.act(0, 0, 0.0) == 0
+    assert plan.value == pytest.approx(1.0) and plan.act(0, 0) == 0
+    assert plan.act(0, 0, plan.budget) == plan.act(0, 0, []) == 0
     mean_plan = static_cvar_plan(m, 1.0)
     assert mean_plan.value == pytest.approx(1.8) and mean_plan.act(0, 0) == 1
     shortcut = np.zeros((3, 4), dtype=int)
@@ -102,7 +106,7 @@ def test_risky_shortcut_static_optima_as_documented():
     np.testing.assert_allclose(values, [-2.0, 2.0])
     np.testing.assert_allclose(probs, [0.05, 0.95])
     np.testing.assert_allclose(static_policy_distribution(m, np.zeros((3, 4), int))[0], [1.0])
-    assert static_cvar_plan(m, 0.3).act(0, 0, 0.0) == 1  # alpha > 0.2: the shortcut
+    assert static_cvar_plan(m, 0.3).act(0, 0) == 1  # alpha > 0.2: the shortcut
 
 
 def test_markov_distribution_matches_enumeration_and_callable_form():
@@ -164,7 +168,7 @@ def test_plan_acts_on_history_or_accumulated_reward_in_the_env():
         for h in range(3):
             a = plan.act(s, h, history)
             if episode < 100:
-                assert a == plan.act(s, h, total) == plan(h, s, history)
+                assert a == plan.act(s, h, plan.budget - total) == plan(h, s, history)
             s2, r, *_ = env.step(a)
             history.append((s, a, r))
             total += r
@@ -187,9 +191,11 @@ def test_static_input_errors():
     with pytest.raises(InvalidParameterError, match="not attainable"):
         plan.act(0, 1, 123.0)
     with pytest.raises(InvalidParameterError, match="'step'"):
-        plan.act(0, 2, 0.0)
+        plan.act(0, 2)
     with pytest.raises(InvalidParameterError, match="'state'"):
-        plan.act(3, 0, 0.0)
+        plan.act(3, 0)
+    with pytest.raises(InvalidParameterTypeError, match="history_or_budget"):
+        plan.act(0, 0, True)
     with pytest.raises(InvalidParameterTypeError, match="history_or_budget"):
         plan.act(0, 0, {"r": 1})
     with pytest.raises(InvalidParameterError, match="must return an int in \\[0, 1\\]"):

@@ -178,7 +178,7 @@ def policies_differ(model: TabularModel, alpha: float, objective: str = "nested"
       that differ only where it cannot matter (unreachable states, states outside every
       alpha-tail, tied actions) do not count.
     - ``"start_action"``: the optimal first action differs in some start state (nested: the
-      greedy CVaR action at step 0; static: ``plan.act(s, 0, 0.0)``). Coarser: it ignores
+      greedy CVaR action at step 0; static: ``plan.act(s, 0)``). Coarser: it ignores
       later steps.
 
     Measured on ``random_mdp(4, 3, 6, seed)``, seeds 0-199, nested CVaR_0.1: plain models
@@ -219,6 +219,6 @@ def policies_differ(model: TabularModel, alpha: float, objective: str = "nested"
 
     plan = static_cvar_plan(model, alpha)
     if criterion == "start_action":
-        return any(plan.act(int(s), 0, 0.0) != pi_mean[0, s] for s in starts)
+        return any(plan.act(int(s), 0) != pi_mean[0, s] for s in starts)
     values, probs = static_policy_distribution(model, pi_mean)
     return bool(plan.value - float(rho(values, weights=probs)) > tol * max(1.0, abs(plan.value)))

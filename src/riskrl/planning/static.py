@@ -193,17 +193,20 @@ class StaticCVaRPlan:
     def horizon(self) -> int:
         return len(self.actions)
 
-    def act(self, state: int, step: int, history_or_budget: float | Sequence = 0.0) -> int:
+    def act(self, state: int, step: int, history_or_budget: float | Sequence | None = None
+            ) -> int:
         """The optimal action in ``state`` at ``step``.
 
         Parameters
         ----------
         state : int
         step : int in [0, H)
-        history_or_budget : float or sequence of (s, a, r), default=0.0
-            Either the reward accumulated before ``step`` (a float: the augmented state of
-            Bäuerle & Ott, whose remaining budget is ``budget - accumulated``) or the history
-            so far as a list of ``(s, a, r)`` tuples, whose rewards are summed.
+        history_or_budget : float, sequence of (s, a, r) or None, default=None
+            What the action depends on besides the state (Bäuerle & Ott's augmented state):
+            either the **remaining budget** ``b_h = budget - (reward accumulated before
+            step)`` as a float (``plan.budget`` at step 0), or the history so far as a list of
+            ``(s, a, r)`` tuples, whose rewards are summed. None: nothing accumulated yet
+            (the remaining budget is ``plan.budget``).
 
         Returns
         -------
@@ -218,13 +221,24 @@ class StaticCVaRPlan:
             raise InvalidParameterError(
                 f"The 'state' of StaticCVaRPlan.act must be an int in [0, {table.shape[0] - 1}]. "
                 f"Got {state!r} instead.")
-        if isinstance(history_or_budget, Real | np.floating | np.integer):
-            c = float(history_or_budget)
+        if history_or_budget is None:
+            c = 0.0
+        elif isinstance(history_or_budget, bool):
+            raise InvalidParameterTypeError(
+                "The 'history_or_budget' of StaticCVaRPlan.act must be the remaining budget "
+                f"(a float) or a list of (s, a, r) tuples. Got {history_or_budget!r} instead.")
+        elif isinstance(history_or_budget, Real | np.floating | np.integer):
+            remaining = float(history_or_budget)
+            if not math.isfinite(remaining):
+                raise InvalidParameterError(
+                    "The 'history_or_budget' of StaticCVaRPlan.act must be a finite remaining "
+                    f"budget. Got {remaining!r} instead.")
+            c = self.budget - remaining
         elif isinstance(history_or_budget, Sequence):
             c = float(sum(float(t[2]) for t in history_or_budget))
         else:
             raise InvalidParameterTypeError(
-                "The 'history_or_budget' of StaticCVaRPlan.act must be the accumulated reward "
+                "The 'history_or_budget' of StaticCVaRPlan.act must be the remaining budget "
                 f"(a float) or a list of (s, a, r) tuples. Got {history_or_budget!r} instead.")
         if not math.isfinite(c):
             raise InvalidParameterError(
@@ -232,10 +246,12 @@ class StaticCVaRPlan:
                 f"reward. Got {c!r} instead.")
         levels = self.levels[int(step)]
         i = int(_nearest(levels, np.array([c]))[0])
-        if abs(levels[i] - c) > self.tol:
+        if abs(levels[i] - c) > self.tol + 4 * np.finfo(float).eps * max(1.0, abs(self.budget),
+                                                                             abs(c)):
             raise InvalidParameterError(
-                f"The accumulated reward {c!r} is not attainable before step {step} in this "
-                f"model (nearest attainable: {levels[i]!r}).")
+                f"The reward accumulated before step {step}, {c!r} (remaining budget "
+                f"{self.budget - c!r}), is not attainable in this model (nearest attainable: "
+                f"{float(levels[i])!r}, remaining budget {self.budget - float(levels[i])!r}).")
         return int(table[int(state), i])
 
     def __call__(self, step: int, state: int, history: Sequence) -> int:
@@ -356,7 +372,7 @@ def static_cvar_plan(model: TabularModel, alpha: float) -> StaticCVaRPlan:
     Returns
     -------
     StaticCVaRPlan
-        ``plan.value``, ``plan.budget``, ``plan.act(state, step, accumulated_or_history)``;
+        ``plan.value``, ``plan.budget``, ``plan.act(state, step, history_or_budget)`` (remaining budget or history);
         the plan is also a callable ``plan(step, state, history)``.
 
     References
