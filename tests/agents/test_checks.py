@@ -172,10 +172,11 @@ def test_make_teacher_is_passed_to_every_learn():
         return ("teacher", agent.seed)
 
     check_agent(_make(NeedsTeacher), SyntheticMDP(horizon=3), make_teacher=make_teacher)
-    # one learn per invalid parameter value, then a and b (the same seed) and c.
-    assert len(seen) > 3 and all(isinstance(a, NeedsTeacher) for a in seen)
+    # invalid values are refused at construction (BaseAgent), before any learn: then a and b
+    # (the same seed) and c learn
+    assert len(seen) == 3 and all(isinstance(a, NeedsTeacher) for a in seen)
     assert len({id(a) for a in seen}) == len(seen)  # one call per learn, with that agent
-    with pytest.raises(AssertionError, match="invalid_parameters"):  # learn(n) alone fails
+    with pytest.raises(TypeError, match="'teacher'"):  # learn(n) alone fails
         check_agent(_make(NeedsTeacher), SyntheticMDP(horizon=3))
 
 

@@ -405,8 +405,12 @@ class _NoSimulator(gymnasium.Env):
     ],
 )
 def test_bad_parameters_raise(params, error, match):
-    with pytest.raises(error, match=match):
-        RAUCB(SyntheticMDP(horizon=3), **params).learn(1)
+    with pytest.raises(error, match=match):  # at construction (fail fast)
+        RAUCB(SyntheticMDP(horizon=3), **params)
+    agent = RAUCB(SyntheticMDP(horizon=3), n_samples=2).set_params(**params)
+    with pytest.raises(error, match=match):  # set after construction: learn checks again
+        agent.learn(1)
+    assert not hasattr(agent, "history_")
 
 
 def test_noncoherent_allowed_on_request():
@@ -416,7 +420,10 @@ def test_noncoherent_allowed_on_request():
 
 def test_env_without_weak_simulator_is_refused():
     with pytest.raises(NoWeakSimulatorError, match="sample_transitions"):
-        RAUCB(_NoSimulator()).learn(1)
+        RAUCB(_NoSimulator())
+    agent = RAUCB(SyntheticMDP(horizon=3), n_samples=2).set_params(env=_NoSimulator())
+    with pytest.raises(NoWeakSimulatorError, match="sample_transitions"):
+        agent.learn(1)
 
 
 def test_bad_learn_and_act_arguments():

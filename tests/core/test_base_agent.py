@@ -37,9 +37,49 @@ def test_params_and_repr():
         agent.set_params(betta=1.0)
 
 
-def test_validation_runs_in_learn():
+def test_validation_runs_at_construction_and_in_learn():
     with pytest.raises(InvalidParameterError, match="'beta' parameter of _Agent"):
-        _Agent("ENV", beta=-1.0).learn(3)
+        _Agent("ENV", beta=-1.0)
+    agent = _Agent("ENV").set_params(beta=-1.0)  # set_params does not check: learn does
+    with pytest.raises(InvalidParameterError, match="'beta' parameter of _Agent"):
+        agent.learn(3)
+
+
+def test_construction_check_waits_for_the_most_derived_init():
+    """A subclass's own parameters exist when the check runs: it runs once, after the most
+    derived __init__, whatever the chain of super().__init__ calls."""
+    calls = []
+
+    class Child(_Agent):
+        _parameter_constraints = {**_Agent._parameter_constraints,
+                                  "gamma": [Interval(Real, 0, 1)]}
+
+        def __init__(self, env, beta=1.0, seed=0, gamma=0.5):
+            super().__init__(env, beta, seed)
+            self.gamma = gamma
+
+        def _validate_params(self):
+            calls.append(self.gamma)
+            super()._validate_params()
+
+    Child("E", gamma=0.25)
+    assert calls == [0.25]
+    with pytest.raises(InvalidParameterError, match="'gamma' parameter of Child"):
+        Child("E", gamma=2.0)
+    assert Child.__init__.__wrapped__.__qualname__.endswith("Child.__init__")
+    import inspect
+
+    assert list(inspect.signature(Child).parameters) == ["env", "beta", "seed", "gamma"]
+
+
+def test_unchecked_construction_skips_the_check_only_inside():
+    from riskrl.agents._base import unchecked_construction
+
+    with unchecked_construction():
+        agent = _Agent("E", beta=-1.0)
+    assert agent.beta == -1.0
+    with pytest.raises(InvalidParameterError):
+        _Agent("E", beta=-1.0)
 
 
 def test_history_cumulative_regret():

@@ -1,16 +1,23 @@
 """Shared machinery of riskrl learners: parameters, validation, histories, save/load.
 
-Estimator-style, after scikit-learn: ``__init__`` stores its arguments and nothing else;
-``learn`` validates them once (from ``_parameter_constraints``) and sets learned state in
-attributes ending with ``_``; ``get_params()`` comes from the signature, so the experiment
+Estimator-style, after scikit-learn: ``__init__`` stores its arguments and computes nothing;
+``learn`` validates them (from ``_parameter_constraints`` and each agent's own checks) before
+any numerics and sets learned state in attributes ending with ``_``. Unlike scikit-learn, the
+same checks also run when an agent is constructed (fail fast: ``RAUCB(env, kernel="foo")``
+raises at once, as ``RAUCB(env, kernel="foo").learn(1)`` does), so a bad value never waits
+for a long run; ``learn`` repeats them for values changed by ``set_params``. ``get_params()`` comes from the signature, so the experiment
 runner can clone and sweep any agent. ``save`` writes the parameters as JSON and the learned
 arrays as ``.npz`` (no pickle); ``load`` rebuilds the agent from both.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import functools
 import os
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -115,6 +122,23 @@ class History:
         return len(self.returns)
 
 
+# set while agents are built without their construction checks (see unchecked_construction)
+_UNCHECKED: contextvars.ContextVar[bool] = contextvars.ContextVar("riskrl_unchecked_agents",
+                                                                  default=False)
+
+
+@contextlib.contextmanager
+def unchecked_construction() -> Iterator[None]:
+    """Build agents inside this block without their construction checks: for ``load``,
+    which checks the env its own way, and for config checks that have no env yet (they call
+    ``validate_params`` on the agent themselves)."""
+    token = _UNCHECKED.set(True)
+    try:
+        yield
+    finally:
+        _UNCHECKED.reset(token)
+
+
 class BaseAgent:
     """Base class: parameters from the signature, validation, and plain-format persistence.
 
@@ -126,6 +150,22 @@ class BaseAgent:
 
     _parameter_constraints: ClassVar[dict[str, list]] = {}
     _state_attributes: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Run ``_validate_params`` once the most derived ``__init__`` has stored every
+        argument (so a subclass's own parameters exist when it runs)."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+
+        @functools.wraps(init)
+        def __init__(self: BaseAgent, *args: Any, **kw: Any) -> None:
+            init(self, *args, **kw)
+            if type(self).__init__ is __init__ and not _UNCHECKED.get():
+                self._validate_params()
+
+        cls.__init__ = __init__  # type: ignore[method-assign]
     _not_saved_params: ClassVar[tuple[str, ...]] = ("env", "model")
 
     def get_params(self) -> dict[str, Any]:
@@ -195,7 +235,8 @@ class BaseAgent:
         first = next(iter(_init_parameter_names(cls)), None)
         if first in cls._not_saved_params:
             params[first] = env
-        agent = cls(**params)
+        with unchecked_construction():  # the env is checked by the agent's own load code
+            agent = cls(**params)
         try:  # the constraint table (as learn checks it): a hand-edited params.json
             validate_params(agent)
         except (InvalidParameterError, InvalidParameterTypeError) as exc:

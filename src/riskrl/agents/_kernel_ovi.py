@@ -120,6 +120,27 @@ class KernelOVI(BaseAgent):
         super()._validate_params()
         if self._observed_samples:  # KOVI (RA-UCB checks its weak simulator first)
             self._check_env_declares()
+            self._check_spaces()
+
+    def _check_spaces(self) -> tuple[int, tuple[int, ...], type, int]:
+        """The env's spaces against the kernels: ``(A, observation shape, dtype, d)``."""
+        env = self.env
+        if not isinstance(env.action_space, spaces.Discrete):
+            raise InvalidParameterError(
+                f"{self._owner} needs a Discrete action space. Got {env.action_space!r}.")
+        A = int(env.action_space.n)
+        obs = env.observation_space
+        if isinstance(obs, spaces.Discrete):
+            raw_shape, raw_dtype, d = (), np.int64, 1
+        elif isinstance(obs, spaces.Box):
+            raw_shape, raw_dtype, d = tuple(obs.shape), np.float64, int(np.prod(obs.shape))
+        else:
+            raise InvalidParameterError(
+                f"{self._owner} needs a Box or Discrete observation space. Got {obs!r}.")
+        action_kernel_matrix(self.action_kernel, A, self._owner)
+        kernel = StateKernel(self.kernel, self.length_scale, getattr(self, "nu", 2.5))
+        kernel.scale(np.zeros((1, d)))  # checks the length_scale's dimension
+        return A, raw_shape, raw_dtype, d
 
     def _check_env_declares(self) -> None:
         base = self._base_env()
@@ -138,18 +159,9 @@ class KernelOVI(BaseAgent):
         steps = H - np.arange(H + 1, dtype=np.float64)
         self.clip_ = np.stack([np.minimum(r_min, steps * r_min), np.maximum(r_max, steps * r_max)])
         self.clip_[:, H] = 0.0
-        if not isinstance(env.action_space, spaces.Discrete):
-            raise InvalidParameterError(
-                f"{self._owner} needs a Discrete action space. Got {env.action_space!r}.")
-        self.n_actions_ = A = int(env.action_space.n)
+        A, raw_shape, raw_dtype, d = self._check_spaces()
+        self.n_actions_ = A
         obs = env.observation_space
-        if isinstance(obs, spaces.Discrete):
-            raw_shape, raw_dtype, d = (), np.int64, 1
-        elif isinstance(obs, spaces.Box):
-            raw_shape, raw_dtype, d = tuple(obs.shape), np.float64, int(np.prod(obs.shape))
-        else:
-            raise InvalidParameterError(
-                f"{self._owner} needs a Box or Discrete observation space. Got {obs!r}.")
         self._raw = (raw_shape, raw_dtype, d)
         # Finite states: V_{h+1} is evaluated once per state and indexed (same numbers).
         self._finite = isinstance(obs, spaces.Discrete)
@@ -158,7 +170,6 @@ class KernelOVI(BaseAgent):
         self.action_kernel_ = action_kernel_matrix(self.action_kernel, A, self._owner)
         self._delta = isinstance(self.action_kernel, str)
         self._kernel = StateKernel(self.kernel, self.length_scale, getattr(self, "nu", 2.5))
-        self._kernel.scale(np.zeros((1, d)))  # checks the length_scale's dimension
         self._n_groups = A if self._delta else 1
         self._group_of = np.arange(A) if self._delta else np.zeros(A, dtype=np.intp)
         self._group_actions = [np.flatnonzero(self._group_of == g) for g in range(self._n_groups)]

@@ -199,14 +199,15 @@ class PbRLBase(BaseAgent):
         check_model_dims(emb, model, "embedding", owner)
         return model, emb
 
-    def _validate_all(self) -> None:
-        self._validate_params()
+    def _validate_params(self) -> None:
+        super()._validate_params()
+        self._check_embedding()
 
     def _setup(self, n_episodes: int, teacher: Any) -> None:
         from riskrl.planning.trajectory import build_history_tree
 
         owner = type(self).__name__
-        self._validate_all()
+        self._validate_params()
         validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)],
                            f"{owner}.learn")
         model, emb = self._check_embedding()

@@ -195,15 +195,15 @@ def check_agent(
             if key == first or cons == "no_validation":
                 continue
             for bad in invalid_values(cons, max_invalid_per_param):
-                broken = cls(**{**params, key: bad})
-                try:
-                    learn(broken, 1)
+                try:  # riskrl's agents refuse it at construction, others in learn
+                    learn(cls(**{**params, key: bad}), 1)
                 except (ValueError, TypeError) as exc:
                     if repr(key) not in str(exc):  # the quoted name: 'nu', not "number"
                         _fail(name, "invalid_parameters",
                               f"{key}={bad!r} raised, but the message does not name {key!r}: {exc}")
                     continue
-                _fail(name, "invalid_parameters", f"{key}={bad!r} was accepted by learn().")
+                _fail(name, "invalid_parameters", f"{key}={bad!r} was accepted by the constructor and "
+                                                 "learn().")
     probes = probe_points(env_or_model)
     if "not_fitted" in todo:
         fresh = make_agent(env_or_model, seeds[0])

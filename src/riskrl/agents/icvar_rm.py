@@ -100,6 +100,10 @@ class ICVaRRM(BaseAgent):
         self.seed = seed
 
     # --- helpers --------------------------------------------------------------------------------
+    def _validate_params(self) -> None:
+        super()._validate_params()
+        self._resolve()
+
     def _resolve(self) -> tuple[Any, Any]:
         """(TabularModel, env or None)."""
         from riskrl.envs.tabular import TabularModel, as_tabular_model

@@ -237,6 +237,7 @@ class RAUCB(KernelOVI):
             )
         require_weak_simulator(self.env, "RAUCB")
         self._check_env_declares()
+        self._check_spaces()
         self.risk_ = rho
 
     def _rho(self, values: np.ndarray) -> np.ndarray:

@@ -265,10 +265,12 @@ def check_config(cfg: Any, config_cls: type, owner: str) -> None:
     # RA-UCB's own hyper-parameters, against its constraint table (no env needed)
     from riskrl._validation import validate_params
     from riskrl.agents import RAUCB
+    from riskrl.agents._base import unchecked_construction
 
-    agent = RAUCB(None, n_samples=cfg.n_samples, beta=cfg.beta,
-                  length_scale=cfg.length_scale, solver=cfg.solver,
-                  n_landmarks=cfg.n_landmarks)
+    with unchecked_construction():
+        agent = RAUCB(None, n_samples=cfg.n_samples, beta=cfg.beta,
+                      length_scale=cfg.length_scale, solver=cfg.solver,
+                      n_landmarks=cfg.n_landmarks)
     try:
         validate_params(agent)
     except (ValueError, TypeError) as exc:
