@@ -34,6 +34,20 @@ def test_check_env_and_declared_attributes():
     env.close()
 
 
+def test_render_modes_are_known_before_construction():
+    """gymnasium.make checks render_mode against the class's metadata: it used to be empty,
+    so every render mode warned that it was not among the possible ones."""
+    assert RiskyHalfCheetahEnv.metadata["render_modes"] == gymnasium.make(
+        "HalfCheetah-v5").unwrapped.metadata["render_modes"]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        env = gymnasium.make(ENV_ID, render_mode="rgb_array")
+    assert env.unwrapped.metadata["render_fps"] == RiskyHalfCheetahEnv.metadata["render_fps"]
+    env.close()
+
+
 
 @pytest.mark.parametrize("kwargs, bounds", [
     ({"forward_reward_weight": 3.0}, (-70.6, 60.0)),     # 3 * 20 m/s above, the penalty below

@@ -174,6 +174,8 @@ def test_planner_input_errors():
         nested_policy_value(m, CVaR(0.1), np.zeros((2, 3)))
     with pytest.raises(InvalidParameterError, match="values in \\[0, 1\\]"):
         nested_policy_value(m, CVaR(0.1), np.full((2, 3), 2))
+    with pytest.raises(InvalidParameterTypeError, match="history-dependent .*trajectory_policy_value"):
+        nested_policy_value(m, CVaR(0.1), lambda step, state, history: 0)
     with pytest.raises(InvalidParameterError, match="'objective'"):
         policies_differ(m, 0.1, objective="both")
     with pytest.raises(InvalidParameterError, match="'alpha'"):

@@ -196,6 +196,10 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
     arXiv:2102.05371.
     """
 
+    # HalfCheetah-v5's (frame_skip 5: 20 frames a second); the instance copies its MuJoCo
+    # env's own, so that gymnasium.make(..., render_mode="rgb_array") knows the modes before
+    metadata = {"render_modes": ["human", "rgb_array", "depth_array", "rgbd_tuple"],
+                "render_fps": 20}
     _parameter_constraints = {
         "horizon": [Interval(Integral, 1, None)],
         "risk_velocity": [Interval(Real, None, None)],

@@ -74,6 +74,13 @@ def greedy(Q: np.ndarray, tol: float = TIE_TOL) -> np.ndarray:
 def check_markov_policy(policy: Any, model: TabularModel, owner: str) -> np.ndarray:
     """Validate a deterministic Markov policy: an int array of shape (H, S) in [0, A)."""
     H, S, A = model.horizon, model.n_states, model.n_actions
+    if callable(policy):  # a HistoryPolicy (agent.policy() of the preference learners)
+        raise InvalidParameterTypeError(
+            f"The 'policy' parameter of {owner} must be a Markov policy, an int array of shape "
+            f"({H}, {S}). Got {type(policy).__name__}, a history-dependent policy: evaluate "
+            "it with riskrl.planning.static_policy_distribution (static risk) or "
+            "riskrl.planning.trajectory.trajectory_policy_value(model, w, embedding, policy, "
+            "objective='nested', alpha=...) (nested CVaR).")
     pi = np.asarray(policy)
     if pi.shape != (H, S) or not np.issubdtype(pi.dtype, np.integer):
         raise InvalidParameterTypeError(
