@@ -39,6 +39,45 @@ def test_regret_counts_the_random_reference():
     np.testing.assert_allclose(h.regret, h.extra["regret1"] + h.extra["regret2"])
 
 
+def test_reference_trajectories_take_uniform_actions():
+    """regret2 comes from the uniform policy's exact value: the trajectories actually shown
+    to the teacher as reference must be uniform too (chi-square over every action taken)."""
+    from scipy import stats
+
+    model = random_mdp(2, 3, 4, rng=1)
+    emb = visit_count_embedding(model)
+    agent = ICVaRRLHF(model, objective="nested", alpha=0.3, embedding=emb, seed=0)
+    h = agent.learn(150, BradleyTerryTeacher(np.ones(emb.dim), emb, rng=0))
+    counts = np.bincount(h.extra["actions2"].ravel(), minlength=3)
+    assert counts.sum() == 600
+    assert stats.chisquare(counts).pvalue > 1e-3
+
+
+def test_plan_reward_is_estimate_plus_the_ellipsoid_bonus(monkeypatch):
+    """The optimistic per-step reward: theta_hat + beta_r ||e_{sa}||_{V^-1}, with V = reg I +
+    sum of the (step-embedding) preference differences' outer products, rebuilt here."""
+    model = random_mdp(3, 2, 3, rng=4)
+    emb = visit_count_embedding(model)
+    agent = ICVaRRLHF(model, objective="nested", alpha=0.3, embedding=emb, seed=0)
+    seen = []
+    original = ICVaRRLHF._markov_plan
+
+    def spy(self, P, reward, radius, sense):
+        if sense == +1:  # (the replan's own data: Z so far, and the fit it just made)
+            seen.append((np.array(reward), self.theta_.Z.copy(), self.theta_.w_hat.copy()))
+        return original(self, P, reward, radius, sense)
+
+    monkeypatch.setattr(ICVaRRLHF, "_markov_plan", spy)
+    agent.learn(12, BradleyTerryTeacher(np.linspace(0, 1, emb.dim), emb, rng=0))
+    conf = agent.theta_
+    assert len(seen) >= 2 and seen[-1][1].shape[0] > 0
+    for reward, Z, w_hat in seen:  # Z rows: per-step visit-count differences / temperature
+        V = conf.reg * np.eye(Z.shape[1]) + Z.T @ Z
+        bonus = conf.beta * np.sqrt(np.diag(np.linalg.inv(V)))
+        np.testing.assert_allclose(reward, (w_hat + bonus).reshape(3, 2), rtol=1e-10)
+        assert np.all(bonus <= conf.beta / np.sqrt(conf.reg) + 1e-12)
+
+
 def test_policy_is_markov_iterated_cvar_of_the_reward_estimate():
     model = random_mdp(3, 2, 4, rng=2)
     emb = visit_count_embedding(model)

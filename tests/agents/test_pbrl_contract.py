@@ -176,3 +176,21 @@ def test_rapbrl_history_records_exact_nonnegative_regret(objective):
     assert history.regret.shape == (20,)
     assert np.all(history.regret >= -1e-9)
     np.testing.assert_allclose(history.cumulative_regret, np.cumsum(history.regret))
+
+
+def test_transition_radii_are_weissman_capped_at_the_simplex_diameter():
+    """r(h, s, a) = scale sqrt(2 S log(2 T H S A / delta) / n), capped at 2 (the L1 diameter
+    of the simplex), and 2 for unvisited pairs (independent re-derivation)."""
+    from riskrl.agents._pbrl_common import TransitionConfidence
+
+    S, A, H, T, delta = 3, 2, 2, 50, 0.1
+    conf = TransitionConfidence(S, A, H, stationary=False, delta=delta, n_episodes=T)
+    states = np.array([[0, 1, 2]] * 400 + [[0, 2, 1]])
+    actions = np.array([[1, 0]] * 400 + [[0, 0]])
+    conf.update(states, actions)
+    r = np.asarray(conf.radius())
+    log_term = np.log(2 * T * H * S * A / delta)
+    assert r[0, 0, 1] == pytest.approx(np.sqrt(2 * S * log_term / 400))  # 400 visits
+    assert r[0, 0, 0] == 2.0 and np.sqrt(2 * S * log_term / 1) > 2  # 1 visit: capped
+    assert r[0, 1, 1] == 2.0  # unvisited
+    assert r.max() <= 2.0

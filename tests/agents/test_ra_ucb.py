@@ -253,6 +253,26 @@ def test_q_is_clipped_to_the_return_range():
         assert np.isclose(q.max(), 4 - h)  # beta = 50: the bonus hits the cap
 
 
+def test_clip_range_allows_early_termination():
+    """Episodes may end after any step (navigation: goal or cliff), so from step h the rest of
+    the return lies in [min(r_min, (H - h) r_min), max(r_max, (H - h) r_max)]: with rewards in
+    [0.5, 1] the lower end is one step's 0.5, not (H - h) * 0.5; with rewards in [-1, -0.5],
+    the upper end is -0.5."""
+    for low, high in ((0.5, 1.0), (-1.0, -0.5)):
+        model = random_mdp(3, 2, 4, 0, reward_low=low, reward_high=high)
+        agent = RAUCB(gymnasium.make("riskrl/TabularMDP-v0", model=model), kernel="onehot",
+                      n_samples=2, beta=0.0)
+        agent.learn(2)
+        r_min, r_max = model.reward_bounds
+        rest = 4 - np.arange(5.0)
+        lower = np.minimum(r_min, rest * r_min)
+        upper = np.maximum(r_max, rest * r_max)
+        lower[4] = upper[4] = 0.0
+        np.testing.assert_allclose(agent.clip_, np.stack([lower, upper]))
+        if low > 0:
+            np.testing.assert_allclose(agent.clip_[0, :4], r_min)
+
+
 # --------------------------------------------------------------------------- KOVI, Nyström
 def test_expectation_with_one_observed_sample_is_kovi():
     """With Expectation and m = 1 sample that is the observed next state (a replaying weak

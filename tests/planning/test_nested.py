@@ -160,6 +160,22 @@ def test_fraction_of_random_models_where_optima_differ():
     assert f["planted", "start_action"] >= 0.5
 
 
+def test_greedy_ties_are_absolute_near_zero_and_relative_far_from_it():
+    """Q within tol * max(1, |max Q|) of the best is a tie (lowest index wins): rounding
+    noise around Q = 0 must not pick an arbitrary action."""
+    from riskrl.planning.nested import greedy
+
+    assert greedy(np.array([-1e-11, 0.0])) == 0  # |gap| 1e-11 < 1e-10 * max(1, 0)
+    assert greedy(np.array([-1e-9, 0.0])) == 1
+    assert greedy(np.array([1e6 - 1e-5, 1e6])) == 0  # relative: 1e-5 < 1e-10 * 1e6
+    assert greedy(np.array([1e6 - 1e-3, 1e6])) == 1
+    # and in the planner: two actions whose values differ by rounding alone
+    P = np.ones((1, 2, 1))
+    R = np.array([[-1e-11, 0.0]])
+    _, _, pi = nested_value_iteration(TabularModel(P, R, horizon=1), CVaR(0.5))
+    assert pi[0, 0] == 0
+
+
 def test_planner_input_errors():
     m = random_mdp(3, 2, 2, 0)
     with pytest.raises(InvalidParameterTypeError, match="env.unwrapped.model"):

@@ -86,6 +86,19 @@ def test_history_dependence_strictly_helps_as_derived():
     assert _brute.brute_static_cvar(model, 0.75)[0] == pytest.approx(5 / 6)
 
 
+def test_budget_is_the_smallest_maximiser():
+    """Return 0 or 1 w.p. 1/2, alpha = 1/2: f(b) = b - E[(b - G)^+] / alpha is 0 at both
+    b = 0 and b = 1; the plan's budget is the smallest, the lower alpha-quantile VaR = 0."""
+    P = np.zeros((3, 1, 3))
+    P[0, 0, 1] = P[0, 0, 2] = 0.5
+    P[1, 0, 1] = P[2, 0, 2] = 1.0
+    R = np.zeros((2, 3, 1))
+    R[1, 2, 0] = 1.0
+    plan = static_cvar_plan(TabularModel(P, R, horizon=2), 0.5)
+    assert plan.value == pytest.approx(0.0, abs=1e-12)
+    assert plan.budget == 0.0
+
+
 def test_alpha_one_is_the_mean_optimum():
     for model in _tiny_models():
         _, V, _ = nested_value_iteration(model, "mean")

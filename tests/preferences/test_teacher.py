@@ -39,6 +39,17 @@ def test_frequencies_match_the_link(link, sigma, temperature, mistake):
     assert teacher.n_queries_ == n
 
 
+@pytest.mark.parametrize("diff, expected", [(3.0, 1.0), (-3.0, 0.0)])
+def test_linear_link_saturates_outside_the_unit_interval(diff, expected):
+    """sigma(x) = clip((1 + x) / 2, 0, 1): a probability even for |<w, phi1 - phi2>| > 1."""
+    w = np.array([1.0, 0.0, 0.0, 0.0])
+    teacher = BradleyTerryTeacher(w, EMB, link="linear", mistake_prob=0.2, rng=0)
+    p = 0.8 * expected + 0.2 * (1 - expected)
+    assert teacher.probability_features(*_phi(1, diff))[0] == pytest.approx(p)
+    answers = teacher.prefer_features(*_phi(20_000, diff))
+    assert abs(answers.mean() - p) < 4.5 * np.sqrt(p * (1 - p) / 20_000)
+
+
 def test_prefer_on_trajectories_and_reward():
     w = np.array([1.0, -2.0, 0.5, 0.0])
     teacher = BradleyTerryTeacher(w, EMB, rng=0)
