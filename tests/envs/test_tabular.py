@@ -38,6 +38,8 @@ R2 = np.array([[0.0, 1.0], [2.0, 3.0]])
      "non-negative"),
     (dict(P=np.where(P2 == 0.5, np.nan, P2), R=R2, horizon=2), InvalidParameterError, "finite"),
     (dict(P=P2, R=np.full((2, 2), np.inf), horizon=2), InvalidParameterError, "finite"),
+    (dict(P=P2, R=np.full((2, 2), 1e308), horizon=2), InvalidParameterError,
+     "keep every return finite: H \\* max\\|R\\| = 2 \\* 1e\\+308 overflows"),
     (dict(P="abc", R=R2, horizon=2), InvalidParameterTypeError, "array of numbers"),
     (dict(P=P2, R=R2, horizon=0), InvalidParameterError, "'horizon' parameter"),
     (dict(P=P2, R=R2, horizon=2.5), InvalidParameterError, "'horizon' parameter"),

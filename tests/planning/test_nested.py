@@ -169,11 +169,33 @@ def test_greedy_ties_are_absolute_near_zero_and_relative_far_from_it():
     assert greedy(np.array([-1e-9, 0.0])) == 1
     assert greedy(np.array([1e6 - 1e-5, 1e6])) == 0  # relative: 1e-5 < 1e-10 * 1e6
     assert greedy(np.array([1e6 - 1e-3, 1e6])) == 1
-    # and in the planner: two actions whose values differ by rounding alone
+    # in the planner the tolerance is relative to the model's return scale H max|R|: a gap
+    # of 1e-11 is a tie among rewards of order 1, not among rewards of order 1e-11
     P = np.ones((1, 2, 1))
-    R = np.array([[-1e-11, 0.0]])
-    _, _, pi = nested_value_iteration(TabularModel(P, R, horizon=1), CVaR(0.5))
+    _, V, pi = nested_value_iteration(TabularModel(P, np.array([[-1e-11, 0.0]]), horizon=1),
+                                      CVaR(0.5))
+    assert pi[0, 0] == 1 and V[0, 0] == 0.0
+    P = np.ones((2, 2, 2)) / 2
+    R = np.array([[-1e-11, 0.0], [1.0, 1.0]])  # scale 1
+    _, V, pi = nested_value_iteration(TabularModel(P, R, horizon=1), CVaR(0.5))
     assert pi[0, 0] == 0
+    m = TabularModel(np.ones((1, 1, 2, 1)), np.array([[[1e-11, 3e-11]]]))
+    _, V, pi = nested_value_iteration(m, Expectation())
+    assert pi[0, 0] == 1 and V[0, 0] == 3e-11
+
+
+def test_static_plan_at_any_reward_scale():
+    """Returns of order 1e-300 used to merge into one atom (an absolute tolerance 1e-9)."""
+    from riskrl.planning import static_cvar_plan
+
+    R = np.array([[[1e-300, 0.0], [0.0, 2e-300]]] * 2)
+    m = TabularModel(np.full((2, 2, 2, 2), 0.5), R)
+    ref = TabularModel(np.full((2, 2, 2, 2), 0.5), R * 1e300)
+    for alpha in (1.0, 0.5):
+        assert static_cvar_plan(m, alpha).value == pytest.approx(
+            1e-300 * static_cvar_plan(ref, alpha).value, rel=1e-12, abs=0)
+    assert static_cvar_plan(ref, 1.0).value == pytest.approx(2.5)
+    assert static_cvar_plan(ref, 0.5).value == pytest.approx(2.0)
 
 
 def test_planner_input_errors():

@@ -132,6 +132,42 @@ def test_means_of_atoms_near_float_max():
     assert np.isfinite(MeanSemideviation(1.0, 2.0)(v))
 
 
+def test_cvar_tail_mass_exact_for_alpha_far_below_an_ulp_of_the_weights():
+    """A weight of 0.3 beside one of 1e-13 used to lose ulps of 0.3 in cumsum - p: 2.4e-5
+    off at alpha = 1e-12, and 25 off after a shift of 1e6 (translation equivariance)."""
+    v, w = np.array([-1.0, 1.0, 2.0]), np.array([1e-13, 0.3, 0.7 - 1e-13])
+    rho = CVaR(1e-12)
+    # mass 1e-13 at -1, the remaining 9e-13 at 1: (-1e-13 + 9e-13) / 1e-12 = 0.8
+    assert rho(v, w) == pytest.approx(0.8, rel=1e-12)
+    assert rho.envelope(v, w).sum() == pytest.approx(1.0, abs=1e-15)
+    assert rho(v + 1e6, w) - 1e6 == pytest.approx(0.8, abs=1e-6)
+    assert rho([-1.0, 1.0], [1e-15, 1 - 1e-15]) == pytest.approx(0.998, rel=1e-12)
+    u = np.random.default_rng(0).normal(size=10**6)  # equal weights: exact masses
+    assert CVaR(0.5).envelope(u).sum() == pytest.approx(1.0, abs=1e-14)
+
+
+def test_cvar_evar_meanvariance_near_the_ends_of_float64():
+    """Finite atoms whose sums (CVaR), ranges (EVaR) or squares (MeanVariance) leave
+    float64's range, or whose range is near its bottom: the value, never inf or NaN."""
+    big = np.array([1.7e308] * 3 + [1e308])
+    assert CVaR(0.9)(np.array([1e308, 1e308])) == 1e308
+    assert CVaR(0.5)(big) == pytest.approx(1.35e308) and CVaR(1.0)(big) == pytest.approx(1.525e308)
+    assert CVaR(0.5)(-big) == -1.7e308
+    wide = np.array([-1e308, 0.0, 1e308])  # max - min overflows
+    assert EVaR(0.5)(wide) == pytest.approx(1e308 * EVaR(0.5)([-1.0, 0.0, 1.0]), rel=1e-12)
+    assert EVaR(1.0)(wide) == 0.0 and EVaR(1.0)(big) == pytest.approx(1.525e308)
+    np.testing.assert_allclose(EVaR(1.0).envelope([-1.7e308, 1.7e308]), [0.5, 0.5])
+    # a range of 2e-300 with a tiny weight: the moments underflowed (NaN)
+    w = np.array([1 - 1e-24, 1e-24])
+    assert EVaR(0.5)([1e-300, -1e-300], w) == pytest.approx(
+        1e-300 * EVaR(0.5)([1.0, -1.0], w), rel=1e-12, abs=0)
+    np.testing.assert_allclose(EVaR(0.5).envelope([1e-300, -1e-300], w),
+                               EVaR(0.5).envelope([1.0, -1.0], w), rtol=1e-12)
+    assert MeanVariance(0.0)([1e300, -1e300]) == 0.0  # lam = 0: the mean (not 0 * inf)
+    assert MeanVariance(1.0)([1e200, 0.0], [0.0, 1.0]) == 0.0  # zero weight: ignored
+    assert MeanVariance(1.0)([1e300, -1e300]) == -np.inf  # its limit: -1e600
+
+
 def test_no_overflow_at_magnitude_1e6():
     rng = np.random.default_rng(0)
     v = rng.normal(size=(50, 30)) * 1e6

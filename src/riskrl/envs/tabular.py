@@ -148,6 +148,10 @@ class TabularModel:
         self._R = R_ro if R_ro.ndim == 3 else np.broadcast_to(R_ro, (H, S, A))
         self.is_stationary = bool(np.all(self._P == self._P[:1]) and np.all(self._R == self._R[:1]))
         self.reward_bounds = (float(R_arr.min()), float(R_arr.max()))
+        if not np.isfinite(H * float(np.abs(R_arr).max())):
+            raise InvalidParameterError(
+                f"The 'R' parameter of {owner} must keep every return finite: H * max|R| = "
+                f"{H} * {float(np.abs(R_arr).max())!r} overflows float64. Rescale the rewards.")
 
     # Read-only views: the model is immutable once validated.
     @property

@@ -36,8 +36,15 @@ from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 __all__ = ["nested_value_iteration", "nested_policy_value", "policies_differ", "greedy"]
 
 TIE_TOL = 1e-10
-"""Actions whose Q is within ``TIE_TOL * max(1, |max Q|)`` of the best count as ties; ties go
-to the lowest action index."""
+"""Actions whose Q is within ``TIE_TOL * max(scale, |max Q|)`` of the best count as ties, with
+``scale`` the model's return scale ``H max |R|`` (1 by default); ties go to the lowest action
+index."""
+
+
+def return_scale(model: TabularModel) -> float:
+    """``H * max |R|``: the magnitude of every return, which the planners' tolerances are
+    relative to (so that a model's rewards in units of 1e-11 or 1e6 plan alike)."""
+    return float(model.horizon * np.abs(model.R).max())
 
 
 def _as_risk(risk: Any, owner: str):
@@ -53,21 +60,24 @@ def _as_risk(risk: Any, owner: str):
     return risk
 
 
-def greedy(Q: np.ndarray, tol: float = TIE_TOL) -> np.ndarray:
-    """Greedy actions along the last axis of ``Q``, ties (within a relative ``tol``) broken by
-    the lowest action index.
+def greedy(Q: np.ndarray, tol: float = TIE_TOL, scale: float = 1.0) -> np.ndarray:
+    """Greedy actions along the last axis of ``Q``, ties (within ``tol * max(scale, |max Q|)``)
+    broken by the lowest action index.
 
     Parameters
     ----------
     Q : ndarray of shape (..., A)
     tol : float, default=1e-10
+    scale : float >= 0, default=1.0
+        The magnitude of the values (the planners pass :func:`return_scale`): below it the
+        tolerance is absolute, so that rounding noise around Q = 0 is a tie.
 
     Returns
     -------
     int ndarray of shape (...)
     """
     best = Q.max(axis=-1, keepdims=True)
-    near = Q >= best - tol * np.maximum(1.0, np.abs(best))
+    near = Q >= best - tol * np.maximum(scale, np.abs(best))
     return np.argmax(near, axis=-1)
 
 
@@ -111,7 +121,8 @@ def nested_value_iteration(model: TabularModel, risk: Any,
     Q : ndarray of shape (H, S, A)
         ``Q[h, s, a] = R[h, s, a] + risk_{s' ~ P[h, s, a]}(V[h + 1, s'])``.
     V : ndarray of shape (H + 1, S)
-        ``V[h] = max_a Q[h]``, ``V[H] = 0``.
+        ``V[h, s] = Q[h, s, policy[h, s]]`` (``max_a Q[h, s]`` up to ``TIE_TOL`` times
+        :func:`return_scale`), ``V[H] = 0``.
     policy : int ndarray of shape (H, S)
         Greedy in Q, ties broken by the lowest action index (see ``TIE_TOL``).
 
@@ -127,10 +138,11 @@ def nested_value_iteration(model: TabularModel, risk: Any,
     Q = np.empty((H, S, A))
     V = np.zeros((H + 1, S))
     policy = np.empty((H, S), dtype=np.intp)
+    scale = return_scale(model)
     for h in range(H - 1, -1, -1):
         values = np.broadcast_to(V[h + 1], (S, A, S))
         Q[h] = model.R[h] + np.asarray(rho(values, weights=model.P[h]), dtype=np.float64)
-        policy[h] = greedy(Q[h])
+        policy[h] = greedy(Q[h], scale=scale)
         V[h] = Q[h, np.arange(S), policy[h]]
     return Q, V, policy
 

@@ -45,7 +45,7 @@ import numpy as np
 from riskrl._validation import Interval, validate_parameter
 from riskrl.envs.tabular import TabularModel, as_tabular_model
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
-from riskrl.planning.nested import check_markov_policy, greedy
+from riskrl.planning.nested import check_markov_policy, greedy, return_scale
 
 __all__ = ["static_cvar_plan", "static_policy_distribution", "StaticCVaRPlan", "MERGE_TOL"]
 
@@ -54,7 +54,7 @@ MERGE_TOL = 1e-9
 
 
 def _scale_tol(model: TabularModel) -> float:
-    return MERGE_TOL * max(1.0, model.horizon * float(np.abs(model.R).max()))
+    return MERGE_TOL * return_scale(model)
 
 
 def _unique_tol(x: np.ndarray, tol: float) -> np.ndarray:
@@ -287,19 +287,21 @@ def _budget_policy(model: TabularModel, budget: float, levels: list[np.ndarray],
     """min_pi E[(b - G)^+] and its policy at one budget, by backward induction over
     (h, s, accumulated level); unreachable states are skipped (their rows stay 0)."""
     H, S = model.horizon, model.n_states
+    scale = return_scale(model)
     best_last = model.R[H - 1].max(axis=-1)
     # last step: take the best reward, W_{H-1}(s, c) = (b - c - max_a R[H-1, s, a])^+
     last = levels[H][_nearest(levels[H], levels[H - 1][None, :] + best_last[:, None])]
     W = np.maximum(budget - last, 0.0)  # (S, n_{H-1})
     actions = [np.empty(0, dtype=np.intp)] * H
-    actions[H - 1] = np.repeat(greedy(model.R[H - 1])[:, None], len(levels[H - 1]), axis=1)
+    actions[H - 1] = np.repeat(greedy(model.R[H - 1], scale=scale)[:, None], len(levels[H - 1]),
+                               axis=1)
     for h in range(H - 2, -1, -1):
         new = np.zeros((S, len(levels[h])))
         act = np.zeros((S, len(levels[h])), dtype=np.intp)
         for s in np.flatnonzero(reach[h]):
             idx = _nearest(levels[h + 1], levels[h][None, :] + model.R[h, s][:, None])  # (A, n)
             Q = np.einsum("at,tai->ai", model.P[h, s], W[:, idx])  # (A, n_h)
-            act[s] = greedy(-Q.T)  # ties: lowest index
+            act[s] = greedy(-Q.T, scale=scale)  # ties: lowest index
             new[s] = Q[act[s], np.arange(Q.shape[1])]
         W, actions[h] = new, act
     return float(W[:, 0] @ model.initial_distribution), actions  # levels[0] == [0]

@@ -87,9 +87,28 @@ def _evar_rows(
                 value[sl], Q = _evar_block(vs * scale[:, None], wb, alpha, a, ws, want_q,
                                            owner, v)
                 value[sl] /= scale
+            bad = ~np.isfinite(value[sl])
             if want_q:
                 q[sl] = Q.T
+                bad |= ~np.isfinite(q[sl]).all(axis=-1)
+            if bad.any():  # a range beyond float64's, or moments lost below it
+                rows = np.flatnonzero(bad) + i
+                value[rows], Q = _evar_rescaled(v[rows], None if w is None else w[rows],
+                                                alpha, a, ws, want_q, owner, v)
+                if want_q:
+                    q[rows] = Q.T
     return value, q
+
+
+def _evar_rescaled(vb: NDArray, wb: NDArray | None, alpha: float, a: float, ws: _Workspace,
+                   want_q: bool, owner: str, v: NDArray) -> tuple[NDArray, NDArray | None]:
+    """``_evar_block`` on rows scaled by the power of 2 of their largest |value| (exact:
+    EVaR(c Z) = c EVaR(Z) for c > 0, and the envelope does not change), so that they are of
+    order 1: for ranges beyond float64's (max Z - min Z overflows) or near its bottom."""
+    vs = vb if wb is None else np.where(wb > 0, vb, 0.0)  # (ignored atoms)
+    _, e = np.frexp(np.max(np.abs(vs), axis=-1))
+    value, Q = _evar_block(np.ldexp(vs, -e[:, None]), wb, alpha, a, ws, want_q, owner, v)
+    return np.ldexp(value, e), Q
 
 
 class _TinyRange(Exception):

@@ -179,4 +179,12 @@ class MeanVariance(RiskMeasure):
     def _value(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
         check_finite(v, owner)
         m = _mean(v, w)
-        return m - self.lam * _mean((v - m[..., None]) ** 2, w)
+        if self.lam == 0.0:
+            return m
+        with np.errstate(over="ignore", invalid="ignore"):  # a variance beyond float64's
+            d = v - m[..., None]  # range is inf: the value is then -inf (its limit), not NaN
+            d *= d
+            var = _mean(d, w)
+            if w is not None and not np.isfinite(var).all():  # 0 * inf at a zero weight
+                var = np.where(np.isfinite(var), var, _mean(np.where(w > 0, d, 0.0), w))
+        return m - self.lam * var

@@ -96,23 +96,41 @@ class CVaR(RiskMeasure):
             check_sorted_finite(vs, owner)
             k = alpha * n  # mass alpha in units of one atom (1/n)
             kf = min(int(math.floor(k)), n)
-            total = np.einsum("...i->...", vs[..., :kf])
-            if kf < n:
-                total = total + (k - kf) * vs[..., kf]
-            return total / k
+            with np.errstate(over="ignore", invalid="ignore"):
+                total = np.einsum("...i->...", vs[..., :kf])
+                if kf < n:
+                    total = total + (k - kf) * vs[..., kf]
+                value = total / k
+                if not np.isfinite(value).all():  # a sum beyond float64's range (near 1e308)
+                    scaled = np.einsum("...i->...", vs[..., :kf] / k)
+                    if kf < n:
+                        scaled = scaled + ((k - kf) / k) * vs[..., kf]
+                    value = np.where(np.isfinite(value), value, scaled)
+            return value
         _, vs, ws = sort_atoms(v, w, owner)
-        return np.einsum("...i,...i->...", vs, self._tail_mass(ws)) / alpha
+        mass = self._tail_mass(ws)
+        # (divided by the mass actually used, alpha up to rounding: exact translation
+        # equivariance even where alpha is far below one ulp of the cumulative weights)
+        return np.einsum("...i,...i->...", vs, mass) / mass.sum(axis=-1)
 
     def _tail_mass(self, ws: NDArray) -> NDArray:
-        """min(p_(i), max(0, alpha - c_{i-1})) on sorted weights."""
-        c_prev = np.cumsum(ws, axis=-1) - ws
+        """min(p_(i), max(0, alpha - c_{i-1})) on sorted weights; c_{i-1} is the exclusive
+        cumulative sum (not cumsum - p, which loses ulps of c_i: far more than a small
+        alpha when a large weight sits next to a tiny one)."""
+        c_prev = np.zeros_like(ws)
+        np.cumsum(ws[..., :-1], axis=-1, out=c_prev[..., 1:])
         return np.clip(self.alpha - c_prev, 0.0, ws)
 
     def _envelope(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
-        if w is None:
-            w = np.broadcast_to(1.0 / v.shape[-1], v.shape)
+        if w is None:  # equal weights: mass clip(k - i, 0, 1) / n on the i-th lowest atom
+            n = v.shape[-1]
+            order, _, _ = sort_atoms(v, np.broadcast_to(1.0 / n, v.shape), owner)
+            k = self.alpha * n
+            q = np.clip(k - np.arange(n, dtype=np.float64), 0.0, 1.0) / k
+            return unsort(np.broadcast_to(q, v.shape), order)
         order, _, ws = sort_atoms(v, w, owner)
-        return unsort(self._tail_mass(ws) / self.alpha, order)
+        mass = self._tail_mass(ws)
+        return unsort(mass / mass.sum(axis=-1, keepdims=True), order)
 
 
 class VaR(RiskMeasure):
