@@ -32,7 +32,6 @@ import numpy as np
 __all__ = ["HistoryTree", "build_history_tree", "PolicyDAG", "restrict_to_policy",
            "as_alpha", "risk_backup", "expected_cost", "cvar_of_atoms", "greedy_actions"]
 
-TIE_TOL = 1e-10
 _MAX_KEY = 2**62
 
 
@@ -234,12 +233,11 @@ def expected_cost(costs: np.ndarray, p: np.ndarray, radius: Any = None,
 
 
 def greedy_actions(Q: np.ndarray, maximize: bool = True) -> np.ndarray:
-    """Best action along the last axis, ties (relative 1e-10) to the lowest index."""
-    if not maximize:
-        Q = -Q
-    best = Q.max(axis=-1, keepdims=True)
-    near = Q >= best - TIE_TOL * np.maximum(1.0, np.abs(best))
-    return np.argmax(near, axis=-1)
+    """Best action along the last axis (:func:`riskrl.planning.nested.greedy`: ties within
+    TIE_TOL * max(1, |best|) to the lowest index); the least one if not ``maximize``."""
+    from riskrl.planning.nested import greedy
+
+    return greedy(Q if maximize else -Q)
 
 
 # ------------------------------------------------------------------- a policy's sub-DAG
