@@ -10,6 +10,8 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 
+from gymnasium.error import ResetNeeded
+
 __all__ = [
     "RiskrlError",
     "InvalidParameterError",
@@ -17,6 +19,7 @@ __all__ = [
     "UnknownNameError",
     "MissingDependencyError",
     "NoWeakSimulatorError",
+    "EpisodeEndedError",
     "did_you_mean",
 ]
 
@@ -43,6 +46,11 @@ class MissingDependencyError(RiskrlError, ImportError):
 
 class NoWeakSimulatorError(InvalidParameterError):
     """The environment does not implement ``sample_transitions`` (the weak simulator)."""
+
+
+class EpisodeEndedError(InvalidParameterError, ResetNeeded):
+    """``step()`` after the episode ended (or before ``reset()``): a ``ValueError`` and
+    Gymnasium's ``ResetNeeded`` alike, in every riskrl environment."""
 
 
 def did_you_mean(name: str, options: Iterable[str]) -> str:

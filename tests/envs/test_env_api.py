@@ -99,3 +99,77 @@ def test_weak_simulator_shapes_and_episode_untouched(env_id):
     for key, value in ref[4].items():
         np.testing.assert_array_equal(np.asarray(got[4][key]), np.asarray(value))
     env.close()
+
+
+def _run_to_the_end(env, seed):
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    for _ in range(env.unwrapped.horizon):
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            return
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_step_after_the_end_is_one_error_type_everywhere(env_id):
+    """Every env raises EpisodeEndedError: a ValueError and Gymnasium's ResetNeeded (forex
+    raised the second alone, the others the first alone)."""
+    from riskrl.errors import EpisodeEndedError
+
+    base = _make(env_id).unwrapped
+    _run_to_the_end(base, 3)
+    while not getattr(base, "_done", False) and env_id == "riskrl/RobotNavigation-v0":
+        base.step(base.action_space.sample())  # (navigation ends only at the goal/cliff)
+    with pytest.raises(EpisodeEndedError, match="reset") as info:
+        for _ in range(base.horizon + 1):
+            base.step(base.action_space.sample())
+    assert isinstance(info.value, ValueError)
+    assert isinstance(info.value, gymnasium.error.ResetNeeded)
+    base.close()
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_reset_options_are_checked_everywhere(env_id):
+    from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+
+    base = _make(env_id).unwrapped
+    with pytest.raises(InvalidParameterError, match=r"unknown options \['sate'\]"):
+        base.reset(seed=0, options={"sate": 1})
+    with pytest.raises(InvalidParameterTypeError, match="'options' .* must be a dict"):
+        base.reset(seed=0, options=[("state", 1)])
+    base.reset(seed=0, options={})
+    base.close()
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_copies_mid_episode_continue_identically(env_id):
+    """deepcopy and pickle (vector envs, Ray) of an env mid-episode: the copy's rewards and
+    observations are the original's, bit for bit (HalfCheetah's physics used to restart)."""
+    import copy
+    import pickle
+
+    env = _make(env_id)
+    env.reset(seed=5)
+    env.action_space.seed(5)
+    env.step(env.action_space.sample())  # (the default tabular model has H = 3)
+    copies = [copy.deepcopy(env), pickle.loads(pickle.dumps(env))]
+    env.action_space.seed(9)
+    actions = [env.action_space.sample() for _ in range(6)]
+
+    def rollout(e):
+        out = []
+        for a in actions:
+            obs, r, terminated, truncated, _ = e.step(a)
+            out.append((np.asarray(obs, dtype=float).copy(), float(r)))
+            if terminated or truncated:
+                break
+        return out
+
+    ref = rollout(env)
+    for c in copies:
+        got = rollout(c)
+        assert len(got) == len(ref)
+        for (o1, r1), (o2, r2) in zip(ref, got, strict=True):
+            np.testing.assert_array_equal(o1, o2)
+            assert r1 == r2
+    env.close()

@@ -251,8 +251,14 @@ def test_bad_simulator_inputs_raise(train_env):
         ((good, [2], 2), "0 \\(sell\\) or 1 \\(buy\\)"),
         ((good, [1], 0), "'m'.*>= 1"),
     ]
+    with pytest.raises(InvalidParameterTypeError, match="actions.*int array"):
+        train_env.sample_transitions(good, np.array([1.0]), 2, rng)
+    with pytest.raises(InvalidParameterTypeError, match="'m'"):
+        train_env.sample_transitions(good, np.array([1]), "3", rng)
+    with pytest.raises(InvalidParameterError, match=r"options\['position'\].*Got array"):
+        train_env.reset(options={"position": np.array([1])})
     for args, match in cases:
-        with pytest.raises(InvalidParameterError, match=match):
+        with pytest.raises((InvalidParameterError, InvalidParameterTypeError), match=match):
             train_env.sample_transitions(*args, rng)
     with pytest.raises(InvalidParameterError, match="'step'.*\\[0, 48\\)"):
         train_env.sample_transitions(good, [1], 2, rng, step=48)

@@ -274,6 +274,19 @@ def test_info_reports_a_fall_also_when_the_cliff_restarts():
         assert not info["fell"]
 
 
+def test_unclear_inputs_get_errors_naming_them():
+    env = RobotNavigationEnv()
+    rng = np.random.default_rng(0)
+    with pytest.raises(InvalidParameterTypeError, match="'states' must be an array of real"):
+        env.sample_transitions("abc", np.array([0]), 2, rng)
+    with pytest.raises(InvalidParameterTypeError, match="'actions' must be an int array"):
+        env.sample_transitions(np.ones((1, 2)), np.array([True]), 2, rng)  # bool: refused
+    for bad in ("ab", (1 + 2j, 1.0)):
+        with pytest.raises((InvalidParameterError, InvalidParameterTypeError),
+                           match=r"options\['state'\]"):
+            env.reset(options={"state": bad})
+
+
 def test_unknown_reset_options_raise():
     with pytest.raises(InvalidParameterError, match=r"unknown options \['sate'\]; the valid key is 'state'"):
         RobotNavigationEnv().reset(options={"sate": (1.0, 1.0)})

@@ -345,3 +345,21 @@ def test_random_mdp_flags_must_be_bools(name):
     with pytest.raises(InvalidParameterTypeError, match=rf"'{name}' parameter of random_mdp must be a bool"):
         random_mdp(3, 2, 3, rng=0, **{name: "False"})
     assert random_mdp(3, 2, 3, rng=0, stationary=np.True_).is_stationary
+
+
+def test_copies_of_a_model_stay_read_only_and_stationary():
+    """pickle, deepcopy and gymnasium.make(env.spec) (which deep-copies its kwargs) rebuild
+    the model: read-only arrays, a stationary P still one broadcast (S, A, S) array."""
+    import copy
+    import pickle
+
+    import gymnasium
+
+    m = random_mdp(4, 3, 6, rng=0, stationary=True)
+    env = gymnasium.make("riskrl/TabularMDP-v0", model=m)
+    for c in (copy.deepcopy(m), pickle.loads(pickle.dumps(m)),
+              gymnasium.make(env.spec).unwrapped.model):
+        for name in ("P", "R", "initial_distribution"):
+            assert not getattr(c, name).flags.writeable, name
+            np.testing.assert_array_equal(getattr(c, name), getattr(m, name))
+        assert c.P.strides[0] == 0 and c.horizon == 6 and c.is_stationary

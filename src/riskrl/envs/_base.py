@@ -18,7 +18,27 @@ import numpy as np
 
 from riskrl.errors import InvalidParameterError
 
-__all__ = ["WeakSimulator", "has_weak_simulator", "require_weak_simulator"]
+__all__ = ["WeakSimulator", "has_weak_simulator", "require_weak_simulator",
+           "check_reset_options"]
+
+
+def check_reset_options(options: Any, valid: tuple[str, ...], owner: str) -> dict[str, Any]:
+    """``reset``'s options as a dict, or a clear error for a non-dict or an unknown key
+    (Gymnasium leaves them to the env; a typo would otherwise be ignored silently)."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        from riskrl.errors import InvalidParameterTypeError
+
+        raise InvalidParameterTypeError(
+            f"The 'options' of {owner}.reset must be a dict or None. Got {options!r} instead.")
+    unknown = sorted(set(options) - set(valid), key=str)
+    if unknown:
+        keys = ("there are none" if not valid else f"the valid key is {valid[0]!r}"
+                if len(valid) == 1 else "the valid keys are "
+                + " and ".join(repr(k) for k in valid))
+        raise InvalidParameterError(f"{owner}.reset got unknown options {unknown!r}; {keys}.")
+    return dict(options)
 
 
 @runtime_checkable

@@ -17,8 +17,9 @@ import numpy as np
 from gymnasium import spaces
 
 from riskrl._validation import Interval, NoneOk, StrOptions, check_random_state, validate_params
+from riskrl.envs._base import check_reset_options
 from riskrl.envs._forex_data import forex_features, lag_weights, load_bars, training_library
-from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+from riskrl.errors import EpisodeEndedError, InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["ForexTradingEnv"]
 
@@ -68,7 +69,12 @@ class ForexTradingEnv(gymnasium.Env):
     reward depends only on the state, the action and the next bar, so the weak simulator
     reproduces it exactly. ``reward_bounds = (-G - 2 * fee, G)`` with
     ``G = max_j |1 - C_{j-1} / C_j|`` over all 2017 bars (about 0.0155): a true bound for
-    replayed and simulated steps alike. ``info["wealth"] = 1 + sum of rewards so far``.
+    replayed and simulated steps alike.
+
+    Info
+    ----
+    ``reset`` and ``step`` alike: ``wealth`` (1 + the rewards so far), ``position`` (q, -1, 0
+    or 1), ``step`` (steps taken), ``time`` (the bar's timestamp) and ``price`` (its close).
 
     Starting State
     --------------
@@ -198,13 +204,7 @@ class ForexTradingEnv(gymnasium.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode (random bar of the split, flat) and return ``(obs, info)``."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"start", "position"}
-        if unknown:
-            raise InvalidParameterError(
-                f"ForexTradingEnv.reset got unknown options {sorted(unknown)!r}; valid keys "
-                "are 'start' and 'position'."
-            )
+        options = check_reset_options(options, ("start", "position"), "ForexTradingEnv")
         start = options.get("start")
         if start is None:
             start = int(self.np_random.integers(self._first_start, self._last_start + 1))
@@ -219,7 +219,8 @@ class ForexTradingEnv(gymnasium.Env):
                 f"leaving window={self.window} and horizon={self.horizon}). Got {start!r} instead."
             )
         position = options.get("position", 0)
-        if isinstance(position, bool) or position not in (-1, 0, 1):
+        if (isinstance(position, bool) or not isinstance(position, Real | np.integer | np.floating)
+                or position not in (-1, 0, 1)):
             raise InvalidParameterError(
                 f"options['position'] of ForexTradingEnv.reset must be -1, 0 or 1. "
                 f"Got {position!r} instead."
@@ -232,7 +233,7 @@ class ForexTradingEnv(gymnasium.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Hold position ``2 * action - 1`` for the next hour of history."""
         if self._t < 0 or self._steps >= self.horizon:
-            raise gymnasium.error.ResetNeeded(
+            raise EpisodeEndedError(
                 "ForexTradingEnv.step called before reset() or after the episode ended "
                 f"(horizon={self.horizon}); call reset() first."
             )
@@ -398,7 +399,7 @@ class ForexTradingEnv(gymnasium.Env):
             )
         actions = np.asarray(actions)
         if actions.shape != (states.shape[0],) or not np.issubdtype(actions.dtype, np.integer):
-            raise InvalidParameterError(
+            raise InvalidParameterTypeError(
                 f"actions of ForexTradingEnv.sample_transitions must be an int array of shape "
                 f"({states.shape[0]},). Got dtype {actions.dtype}, shape {actions.shape} instead."
             )
@@ -408,7 +409,8 @@ class ForexTradingEnv(gymnasium.Env):
                 f"Got {np.unique(actions[(actions != 0) & (actions != 1)]).tolist()!r}."
             )
         if isinstance(m, bool) or not isinstance(m, Integral | np.integer) or m < 1:
-            raise InvalidParameterError(
+            raise (InvalidParameterError if isinstance(m, Real) and not isinstance(m, bool)
+                   else InvalidParameterTypeError)(
                 f"The 'm' parameter of ForexTradingEnv.sample_transitions must be an int >= 1. "
                 f"Got {m!r} instead."
             )
@@ -429,7 +431,7 @@ class ForexTradingEnv(gymnasium.Env):
         if self.render_mode is None:
             return None
         if self._t < 0:
-            raise gymnasium.error.ResetNeeded("ForexTradingEnv.render called before reset().")
+            raise EpisodeEndedError("ForexTradingEnv.render called before reset().")
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 

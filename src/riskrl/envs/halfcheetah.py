@@ -25,7 +25,8 @@ import gymnasium
 import numpy as np
 
 from riskrl._validation import Interval, validate_parameter
-from riskrl.errors import InvalidParameterError, MissingDependencyError
+from riskrl.envs._base import check_reset_options
+from riskrl.errors import EpisodeEndedError, InvalidParameterError, MissingDependencyError
 
 __all__ = ["RiskyHalfCheetahEnv", "risky_forward_reward", "load_halfcheetah"]
 
@@ -241,6 +242,7 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
+        check_reset_options(options, (), "RiskyHalfCheetahEnv")
         self.mujoco_env._np_random = self.np_random  # one generator for everything
         obs, info = self.mujoco_env.reset()
         self._t = 0
@@ -249,7 +251,7 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._t >= self.horizon:
-            raise InvalidParameterError("step() called after the episode ended; call reset().")
+            raise EpisodeEndedError("step() called after the episode ended; call reset().")
         action = np.asarray(action)
         if action.shape != self.action_space.shape:
             raise InvalidParameterError(
@@ -283,6 +285,33 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
 
     def render(self) -> Any:
         return self.mujoco_env.render()
+
+    # --- copies (pickle, deepcopy, vector envs) ----------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        """Gymnasium's MuJoCo env pickles as its constructor arguments only (a fresh
+        simulation); the physics mid-episode is saved here beside the step counter and the
+        generator, so that a copy continues the episode exactly (MuJoCo's integration state:
+        time, qpos, qvel, act, warm start, controls)."""
+        import mujoco
+
+        state = self.__dict__.copy()
+        env = self.mujoco_env
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(env.model, spec))
+        mujoco.mj_getState(env.model, env.data, physics, spec)
+        state["_physics"] = physics
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        import mujoco
+
+        physics = state.pop("_physics")
+        self.__dict__.update(state)
+        env = self.mujoco_env
+        mujoco.mj_setState(env.model, env.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(env.model, env.data)
+        if self._np_random is not None:
+            env._np_random = self._np_random
 
     def close(self) -> None:
         self.mujoco_env.close()

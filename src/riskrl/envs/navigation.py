@@ -25,7 +25,8 @@ from riskrl._validation import (
     validate_parameter,
     validate_params,
 )
-from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+from riskrl.envs._base import check_reset_options
+from riskrl.errors import EpisodeEndedError, InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["RobotNavigationEnv", "ACTION_MOVES"]
 
@@ -91,6 +92,12 @@ class RobotNavigationEnv(gymnasium.Env):
     -----------
     Terminated on reaching the goal, or on landing in the cliff when ``cliff="absorbing"``;
     truncated after ``horizon`` (30) steps.
+
+    Info
+    ----
+    ``reset``: ``{"step": 0}``. ``step``: ``step`` (steps taken), ``reached_goal``,
+    ``in_cliff`` (the landing point is inside the cliff), ``fell`` (the move landed in the
+    cliff; with ``cliff="restart"`` the robot is then back at ``start``, outside it).
 
     Weak simulator
     --------------
@@ -379,7 +386,12 @@ class RobotNavigationEnv(gymnasium.Env):
         return self._absorbing_transition(states, actions, angles)
 
     def _check_states(self, states: Any, name: str = "states") -> np.ndarray:
-        s = np.asarray(states, dtype=np.float64)
+        try:
+            s = np.asarray(states, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidParameterTypeError(
+                f"{name!r} must be an array of real positions, shape (N, 2). Got "
+                f"{states!r} instead.") from None
         if s.ndim != 2 or s.shape[1] != 2:
             raise InvalidParameterError(
                 f"{name!r} must be an array of shape (N, 2). Got shape {s.shape!r} instead."
@@ -394,7 +406,7 @@ class RobotNavigationEnv(gymnasium.Env):
 
     def _check_actions(self, actions: Any, n: int) -> np.ndarray:
         a = np.asarray(actions)
-        if a.shape != (n,) or not (np.issubdtype(a.dtype, np.integer) or a.dtype == bool):
+        if a.shape != (n,) or not np.issubdtype(a.dtype, np.integer):
             raise InvalidParameterTypeError(
                 f"'actions' must be an int array of shape ({n},) with values in {{0, 1, 2, 3}}. "
                 f"Got dtype {a.dtype} and shape {a.shape!r} instead."
@@ -409,16 +421,14 @@ class RobotNavigationEnv(gymnasium.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        unknown = set(options or {}) - {"state"}
-        if unknown:
-            raise InvalidParameterError(
-                f"RobotNavigationEnv.reset got unknown options {sorted(unknown)!r}; the valid key "
-                "is 'state'.")
-        state = None if options is None else options.get("state")
+        state = check_reset_options(options, ("state",), "RobotNavigationEnv").get("state")
         if state is None:
             self._position = self._start.copy()
         else:
-            p = np.asarray(state, dtype=np.float64)
+            try:
+                p = np.asarray(state, dtype=np.float64)
+            except (TypeError, ValueError):
+                p = np.zeros(0)
             if p.shape != (2,):
                 raise InvalidParameterError(
                     f"options['state'] must be a position (x, y). Got {state!r} instead."
@@ -449,7 +459,7 @@ class RobotNavigationEnv(gymnasium.Env):
                 f"Got {action!r} instead."
             )
         if self._done:
-            raise InvalidParameterError("step() called after the episode ended; call reset().")
+            raise EpisodeEndedError("step() called after the episode ended; call reset().")
         angle = self.np_random.uniform(-np.pi, np.pi, size=(1, 1))
         ends, rewards, terms, fell = self._absorbing_transition(
             self._position[None], np.array([int(action)]), angle, return_fell=True)

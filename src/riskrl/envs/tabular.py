@@ -28,7 +28,8 @@ from riskrl._validation import (
     check_random_state,
     validate_parameter,
 )
-from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+from riskrl.envs._base import check_reset_options
+from riskrl.errors import EpisodeEndedError, InvalidParameterError, InvalidParameterTypeError
 
 __all__ = [
     "TabularModel",
@@ -146,12 +147,18 @@ class TabularModel:
         # A stationary input is broadcast along the step axis (a read-only view, no copies).
         self._P = P_ro if P_ro.ndim == 4 else np.broadcast_to(P_ro, (H, S, A, S))
         self._R = R_ro if R_ro.ndim == 3 else np.broadcast_to(R_ro, (H, S, A))
+        self._given = (P_ro, R_ro)  # (for copies: rebuilt, hence read-only, as given)
         self.is_stationary = bool(np.all(self._P == self._P[:1]) and np.all(self._R == self._R[:1]))
         self.reward_bounds = (float(R_arr.min()), float(R_arr.max()))
         if not np.isfinite(H * float(np.abs(R_arr).max())):
             raise InvalidParameterError(
                 f"The 'R' parameter of {owner} must keep every return finite: H * max|R| = "
                 f"{H} * {float(np.abs(R_arr).max())!r} overflows float64. Rescale the rewards.")
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle and deepcopy rebuild the model from its arrays as given (validated again,
+        read-only, a stationary P still one (S, A, S) array), not attribute by attribute."""
+        return type(self), (*self._given, self.initial_state, self.horizon)
 
     # Read-only views: the model is immutable once validated.
     @property
@@ -341,12 +348,7 @@ class TabularMDPEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        unknown = set(options or {}) - {"state"}
-        if unknown:
-            raise InvalidParameterError(
-                f"{type(self).__name__}.reset got unknown options {sorted(unknown)!r}; the valid "
-                "key is 'state'.")
-        state = None if options is None else options.get("state")
+        state = check_reset_options(options, ("state",), type(self).__name__).get("state")
         if state is None:
             self._state = int(self.model.sample_initial(self.np_random))
         else:
@@ -358,7 +360,7 @@ class TabularMDPEnv(gymnasium.Env):
     def step(self, action):
         a = self._check_index(action, self.model.n_actions, "action")
         if self._t >= self.horizon:
-            raise InvalidParameterError("step() called after the episode ended; call reset().")
+            raise EpisodeEndedError("step() called after the episode ended; call reset().")
         h, s = self._t, self._state
         reward = float(self.model.R[h, s, a])
         self._state = int(self.model.sample_next(h, s, a, self.np_random))
