@@ -463,3 +463,67 @@ def test_reward_checks_its_sums(sums):
     agent.learn(1)
     with pytest.raises(InvalidParameterError, match=r"'sums' of DeepPbRL.reward .* shape \(n, 5\)"):
         agent.reward(sums)
+
+
+def _iteration_rng(seed: int, stream: int, k: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, k)))
+
+
+def test_teacher_draws_from_its_own_stream(monkeypatch):
+    """Iteration k's teacher gets a fresh generator of stream (2, k), not the perturbation /
+    query stream (1, k) that drew eps and the rollout seeds."""
+    import riskrl.agents.deep_pbrl as module
+
+    real = module.make_teacher
+    seen = []
+
+    def spy(temperature, mistake_prob, rng):
+        seen.append(rng.bit_generator.state)
+        return real(temperature, mistake_prob, rng)
+
+    monkeypatch.setattr(module, "make_teacher", spy)
+    agent = DeepPbRL(seed=5, **TINY)
+    agent.learn(2)
+    assert seen == [_iteration_rng(5, 2, k).bit_generator.state for k in range(2)]
+    assert seen[0] != _iteration_rng(5, 1, 0).bit_generator.state
+
+
+def test_mirrored_perturbations_share_their_env_seeds(monkeypatch):
+    """Antithetic pairs (+eps, -eps) are rolled out with the same env seeds (common random
+    numbers): seeds [s1, s2, s1, s2], drawn from stream (1, k) after eps."""
+    import riskrl.agents.deep_pbrl as module
+
+    real = module.rollout
+    seen = []
+
+    def spy(venv, params, seeds, *args):
+        seen.append((np.array(params), np.array(seeds)))
+        return real(venv, params, seeds, *args)
+
+    monkeypatch.setattr(module, "rollout", spy)
+    agent = DeepPbRL(seed=7, **TINY)
+    agent.learn(1)
+    ((params, seeds),) = seen
+    rng = _iteration_rng(7, 1, 0)
+    half = rng.standard_normal((2, params.shape[1]))
+    expected = rng.integers(0, 2**31 - 1, size=2)
+    assert seeds.tolist() == [*expected.tolist(), *expected.tolist()]
+    assert len(set(seeds.tolist())) == 2
+    centre = params.mean(axis=0)  # +eps and -eps average to the policy mean
+    np.testing.assert_allclose(params[:2] - centre, -(params[2:] - centre), atol=1e-12)
+    np.testing.assert_allclose((params[:2] - centre) / agent.noise_std, half, atol=1e-9)
+
+
+def test_d_optimal_selection_never_repeats_a_pair():
+    """One dominant direction: the widest pair stays widest after its rank-one update, so
+    only the mask of chosen pairs stops it from being picked again."""
+    agent = DeepPbRL(seed=0, **TINY)
+    agent.pref_x1_ = np.zeros((0, 1))
+    agent.pref_x2_ = np.zeros((0, 1))
+    phi = np.array([[0.0], [10.0], [0.5]])
+    pairs = agent._select_pairs(phi, 3, np.random.default_rng(0))
+    assert pairs.tolist() == [[0, 1], [1, 2], [0, 2]]
+    phi = np.random.default_rng(1).normal(size=(5, 2)) * [[10.0, 0.1]]
+    pairs = agent._select_pairs(phi, 10, np.random.default_rng(0))
+    every = [tuple(p) for p in np.transpose(np.triu_indices(5, k=1)).tolist()]
+    assert sorted(map(tuple, pairs.tolist())) == every

@@ -248,3 +248,19 @@ def test_numpy_bool_stationary_saves(tmp_path):
     agent.learn(3, _teacher(emb, 1))
     agent.save(tmp_path / "a")
     assert RAPbRL.load(tmp_path / "a", TINY).get_params()["stationary"] is False
+
+
+def test_second_oracle_bonus_is_measured_from_the_centre():
+    """Optimistic leaf rewards <w, phi> + beta ||phi - c||_{V^-1} by hand: w = (1, -1),
+    V^-1 = diag(1, 4), beta = 1/2, phi in {(1, 0), (0, 1)}.
+    c = None (0): norms 1 and 2 -> (1 + 1/2, -1 + 1) = (1.5, 0).
+    c = (1, 0) (the first policy's envelope features): phi - c = (0, 0) and (-1, 1), norms 0
+    and sqrt(1 + 4) -> (1, -1 + sqrt(5) / 2)."""
+    from riskrl.agents._pbrl_pair_search import PairSearch
+
+    conf = {"w": np.array([1.0, -1.0]), "Vi": np.diag([1.0, 4.0]), "beta": 0.5}
+    feats = np.eye(2)
+    np.testing.assert_allclose(PairSearch._bonus_values(conf, feats, None), [1.5, 0.0],
+                               atol=1e-15)
+    np.testing.assert_allclose(RAPbRL._bonus_values(conf, feats, np.array([1.0, 0.0])),
+                               [1.0, -1.0 + np.sqrt(5.0) / 2], atol=1e-15)

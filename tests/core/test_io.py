@@ -75,3 +75,19 @@ def test_npz_keys_that_are_savez_arguments_and_object_fields(tmp_path):
     assert sorted(got) == ["allow_pickle", "file"] and got["allow_pickle"].tolist() == [0, 1, 2]
     with pytest.raises(TypeError, match=r"holds Python objects and needs pickle"):
         write_npz(path, {"s": np.zeros(2, dtype=[("a", object)])})
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o002, 0o664), (0o077, 0o600)])
+def test_atomic_write_gives_the_usual_file_mode(tmp_path, umask, mode):
+    """The file gets 0o666 & ~umask like open() would, not the 0o600 of mkstemp's temp file."""
+    import stat
+
+    old = os.umask(umask)
+    try:
+        path = atomic_write_bytes(tmp_path / "f.bin", b"x")
+        json_path = write_json(tmp_path / "d" / "f.json", {"a": 1})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == mode
+    assert stat.S_IMODE(json_path.stat().st_mode) == mode
+    assert os.umask(old) == old  # the umask is restored

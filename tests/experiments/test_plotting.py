@@ -95,3 +95,34 @@ def test_regret_of_unequal_or_partly_unknown_seeds_stays_aligned():
     full = frame.assign(regret=frame["regret"].fillna(2.0))
     np.testing.assert_array_equal(_per_seed(full, "regret")["a cvar:0.1"],
                                   [[1.0, 2.0, 3.0, 4.0], [10.0, 20.0, 30.0, 40.0]])
+
+
+def test_plot_run_regret_curves_are_cumulative_per_seed(tmp_path, monkeypatch):
+    """plot_run draws the regret summed over each seed's episodes (one row per seed)."""
+    import pandas as pd
+
+    import riskrl.experiments.plotting as plotting
+    from riskrl.experiments.report import plot_run
+
+    frame = pd.DataFrame({"algo": "a", "env": "e", "risk": "cvar:0.1",
+                          "seed": [0] * 3 + [1] * 3, "episode": [0, 1, 2] * 2,
+                          "return": [0.5] * 6, "reward": "env",
+                          "regret": [1.0] * 3 + [2.0] * 3, "wall_time": 0.0})
+    frame.to_parquet(tmp_path / "results.parquet")
+    seen = {}
+
+    def spy(name):
+        def fake(data, path, **kwargs):
+            seen[name] = {k: np.asarray(v) for k, v in data.items()}
+            return path
+        return fake
+
+    for name in ("plot_regret_curves", "plot_learning_curves", "plot_return_histograms"):
+        monkeypatch.setattr(plotting, name, spy(name))
+    paths = plot_run(tmp_path)
+    assert [p.name for p in paths] == ["regret_curves.png", "learning_curves.png",
+                                       "return_histograms.png"]
+    (curve,) = seen["plot_regret_curves"].values()
+    np.testing.assert_array_equal(curve, [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
+    (returns,) = seen["plot_learning_curves"].values()
+    np.testing.assert_array_equal(returns, np.full((2, 3), 0.5))

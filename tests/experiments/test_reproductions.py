@@ -158,3 +158,21 @@ def test_ra_pbrl_bad_arguments_refused_before_any_work(tmp_path, kwargs, exc, ma
         with pytest.raises(getattr(errors, exc), match=match.replace("{o}", objective)):
             fn(tmp_path / "out", quick=True, progress=False, **kwargs)
     assert not (tmp_path / "out").exists()
+
+
+def test_ra_pbrl_model_w_star_and_teacher_streams_are_independent():
+    """The model, w* and the teacher's noise each get their own SeedSequence child: the
+    teacher does not replay the draws that made w*."""
+    import numpy as np
+
+    from riskrl.experiments.reproductions.ra_pbrl import _setting, _streams
+
+    first = [g.random() for g in _streams(0)]
+    assert first == pytest.approx([0.9429375528828794, 0.6771968569751019,
+                                   0.8382711479571602], abs=1e-15)
+    assert len(set(first)) == 3
+    children = np.random.SeedSequence(0).spawn(3)
+    assert first == [np.random.default_rng(c).random() for c in children]
+    _, _, w, g_teacher = _setting(0, False, "counts")
+    assert w[0] == pytest.approx(0.6771968569751019, abs=1e-15)  # w* from the 2nd child
+    assert g_teacher.random() == pytest.approx(0.8382711479571602, abs=1e-15)  # 3rd child

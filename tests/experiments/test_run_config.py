@@ -114,3 +114,22 @@ def test_equivalent_risk_strings_and_a_lone_root_seed_are_refused():
         resolve_config({**base, "root_seed": 5})
     assert resolve_config({**base, "root_seed": 0})["seed"] == [0]  # (as config.toml holds it)
     assert len(resolve_config({**base, "risk": ["cvar:0.1", "cvar:0.2"]})["risk"]) == 2
+
+
+def test_teacher_kwargs_are_part_of_the_cell_id():
+    """Two runs differing only in the teacher's temperature compute different numbers."""
+    base = {**BASE, "algo": "ra-pbrl"}
+    cold = expand_grid(resolve_config({**base, "teacher_kwargs": {"temperature": 1.0}}))
+    hot = expand_grid(resolve_config({**base, "teacher_kwargs": {"temperature": 5.0}}))
+    assert len(cold) == len(hot) == 1
+    assert cold[0]["teacher_kwargs"] == {"temperature": 1.0}
+    assert hot[0]["teacher_kwargs"] == {"temperature": 5.0}
+    assert cold[0]["cell_id"] != hot[0]["cell_id"]
+    assert cell_id(dict(cold[0], teacher_kwargs={"temperature": 5.0})) == hot[0]["cell_id"]
+
+
+def test_algorithm_kwargs_override_the_shared_ones():
+    cfg = resolve_config({**BASE, "algo": ["ra-pbrl", "icvar-rm"],
+                          "algo_kwargs": {"delta": 0.1, "ra-pbrl": {"delta": 0.2}}})
+    by_algo = {c["algo"]: c["algo_kwargs"] for c in expand_grid(cfg)}
+    assert by_algo == {"ra-pbrl": {"delta": 0.2}, "icvar-rm": {"delta": 0.1}}

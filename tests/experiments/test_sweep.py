@@ -443,3 +443,50 @@ def test_a_cell_that_always_crashes_fails_alone(tmp_path):
     with pytest.raises(SweepError, match=r"1 of 4 cells failed.*seed=0.*crashed 1 times"):
         run_sweep(config, out, workers=2, max_retries=1, quiet=True)
     assert len(list((out / "cells").glob("*[0-9a-f].parquet"))) == 3
+
+
+def _tiny_result(with_eval: bool = True):
+    from types import SimpleNamespace
+
+    frame = pd.DataFrame({"episode": [0, 1], "return": [1.0, 2.0]})
+    ev = pd.DataFrame({"episode": [0], "return": [3.0]}) if with_eval else None
+    return SimpleNamespace(frame=frame, eval_frame=ev, agent_files={"agent.json": b"{}"})
+
+
+def test_an_interrupted_write_cell_leaves_no_finished_cell(tmp_path, monkeypatch):
+    """The training table is written last: a cell whose config (or agent, or evaluation)
+    could not be written is not listed as finished, so the next run redoes it."""
+    cell = {"cell_id": "abc", "algo": STANDIN, "save_agent": True}
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    out = tmp_path / "run"
+    with monkeypatch.context() as m:
+        m.setattr(_rundir, "write_json", boom)
+        with pytest.raises(OSError, match="disk full"):
+            _rundir.write_cell(out, cell, _tiny_result())
+    assert _rundir.finished_cells(out) == set()
+    assert not (out / "cells" / "abc.parquet").exists()
+    with monkeypatch.context() as m:
+        m.setattr(_rundir, "atomic_write_bytes", boom)
+        with pytest.raises(OSError, match="disk full"):
+            _rundir.write_cell(out, cell, _tiny_result())
+    assert _rundir.finished_cells(out) == set()
+    _rundir.write_cell(out, cell, _tiny_result())  # uninterrupted: finished
+    assert _rundir.finished_cells(out) == {"abc"}
+    assert (out / "agents" / "abc" / "agent.json").read_bytes() == b"{}"
+    assert pd.read_parquet(out / "cells" / "abc.eval.parquet")["return"].tolist() == [3.0]
+
+
+def test_merge_removes_a_stale_evaluation_table(tmp_path):
+    """No cell left with an evaluation: the merged evaluation.parquet of before goes."""
+    out = tmp_path / "run"
+    out.mkdir()
+    pd.DataFrame({"return": [1.0]}).to_parquet(out / "evaluation.parquet")
+    frame = _rundir.merge(out, [])
+    assert not (out / "evaluation.parquet").exists()
+    assert len(frame) == 0 and list(frame.columns) == list(RESULT_COLUMNS)
+    assert len(pd.read_parquet(out / "results.parquet")) == 0
+    _rundir.merge(out, [])  # and nothing to remove is no error
+    assert not (out / "evaluation.parquet").exists()

@@ -321,3 +321,131 @@ def test_history_policy_and_sampling_validate_their_input():
         sample_trajectories(model, plan, -1, 0)
     with pytest.raises(InvalidParameterError, match=r"was built for \(S, A, H\) = \(2, 2, 3\)"):
         sample_trajectories(random_mdp(3, 2, 3, rng=0), plan, 2, 0)
+
+
+# ------------------------------------------------------------- engine and tree internals
+def test_maximize_budget_returns_the_smallest_maximiser():
+    """F(b) = min(b, 10) on b = 0, 1, ..., 39 (more candidates than one batch of 16, so the
+    branch and bound runs): the maximum 10 is attained at every b >= 10; the budget returned
+    must be the least maximiser, b = 10 (the documented VaR_alpha convention)."""
+    from riskrl.planning._traj_engine import maximize_budget
+
+    value, budget, n_eval = maximize_budget(lambda b: np.minimum(b, 10.0), np.arange(40.0),
+                                            0.5)
+    assert value == 10.0
+    assert budget == 10.0
+    assert 16 <= n_eval <= 40
+
+
+def test_var_of_atoms_reads_the_sorted_values():
+    """Atoms 3, 1, 2 with mass 1/3 each: P(r <= 1) = 1/3 >= 0.1, so VaR_0.1 = 1 (not the
+    first listed value 3); P(r <= 2) = 2/3 >= 0.5 > 1/3, so VaR_0.5 = 2."""
+    from riskrl.planning._traj_engine import var_of_atoms
+
+    assert var_of_atoms(np.array([3.0, 1.0, 2.0]), np.ones(3) / 3, 0.1) == 1.0
+    assert var_of_atoms(np.array([3.0, 1.0, 2.0]), np.ones(3) / 3, 0.5) == 2.0
+
+
+def test_expected_cost_l1_extremes_by_hand():
+    """Costs (0, 1), p = (1/2, 1/2), L1 radius 1/2: the extremes move radius/2 = 1/4 of mass.
+    sense=+1 (least cost): q = (3/4, 1/4), E = 1/4; sense=-1: q = (1/4, 3/4), E = 3/4."""
+    from riskrl.planning._traj_tree import expected_cost
+
+    c, p = np.array([0.0, 1.0]), np.array([0.5, 0.5])
+    assert expected_cost(c, p, 0.5, sense=+1) == pytest.approx(0.25, abs=1e-15)
+    assert expected_cost(c, p, 0.5, sense=-1) == pytest.approx(0.75, abs=1e-15)
+    assert expected_cost(c, p, 0.5, sense=0) == pytest.approx(0.5, abs=1e-15)
+
+
+def test_full_level_backup_cost_shift_favours_the_least_cost():
+    """One node (n_h = 1), S = 2, A = 1, every (s, a) leads to the single child node whose
+    costs are (0, 1) in next states 0 and 1; P = (1/2, 1/2), radius 1/2. With cost=True,
+    sense=+1 is optimism, i.e. least expected cost: q = (3/4, 1/4) -> 1/4 in both states;
+    sense=-1: q = (1/4, 3/4) -> 3/4. The value backup (cost=False) with sense=+1 moves mass
+    to the larger value instead: mean (alpha = 1) 3/4."""
+    from riskrl.planning._traj_tree import full_level_backup
+
+    costs = np.array([[[0.0, 1.0]]])          # (m=1, n_{h+1}=1, S=2)
+    child = np.zeros((1, 2, 1), dtype=np.intp)  # (n_h=1, S=2, A=1)
+    P_h = np.full((2, 1, 2), 0.5)
+    radius = np.full((2, 1), 0.5)
+    opt = full_level_backup(costs, child, P_h, None, radius, +1, cost=True)
+    pes = full_level_backup(costs, child, P_h, None, radius, -1, cost=True)
+    assert opt.shape == (1, 1, 2, 1)
+    np.testing.assert_allclose(opt.ravel(), [0.25, 0.25], atol=1e-15)
+    np.testing.assert_allclose(pes.ravel(), [0.75, 0.75], atol=1e-15)
+    val = full_level_backup(costs, child, P_h, 1.0, radius, +1)
+    np.testing.assert_allclose(val.ravel(), [0.75, 0.75], atol=1e-15)
+
+
+def test_policy_key_ignores_histories_after_impossible_start_states():
+    """S = A = 2, H = 2, visit counts. Two tables that agree from start state 0 and differ
+    only after start state 1 (step 0 in state 1: action 0 vs 1, and then different actions
+    at the statistic of (1, 1)): from start 0 alone they reach the same histories with the
+    same actions, so key([0]) must coincide (the agent de-duplicates its candidates by it);
+    with every start state possible they differ."""
+    emb = visit_count_embedding(random_mdp(2, 2, 2, rng=0))
+    tree = build_history_tree(emb)
+    cell = {(s, a): int(tree.lookup(1, np.eye(4, dtype=int)[s * 2 + a][None])[0])
+            for s in range(2) for a in range(2)}
+    assert sorted(cell.values()) == [0, 1, 2, 3]
+    a0 = [np.zeros((1, 2), int), np.zeros((4, 2), int)]
+    b0 = [np.zeros((1, 2), int), np.zeros((4, 2), int)]
+    b0[0][0, 1] = 1                 # impossible start 1: action 1 -> statistic e_(1,1)
+    b0[1][cell[(1, 1)], :] = 1      # reached only through that start
+    pa, pb = HistoryPolicy(tree, a0), HistoryPolicy(tree, b0)
+    # From start 0 only the statistic of (0, 0) is reachable at step 1.
+    np.testing.assert_array_equal(pa.dag(np.array([0])).index[1], [cell[(0, 0)]])
+    np.testing.assert_array_equal(pb.dag(np.array([0])).index[1], [cell[(0, 0)]])
+    assert pa.key(np.array([0])) == pb.key(np.array([0]))
+    assert pa.key() != pb.key()
+
+
+def test_history_policy_refuses_action_equal_to_n_actions():
+    """Actions are 0..A-1: a table holding A (= 2 here) is refused at construction (it
+    would index past the tree's children later), A - 1 is accepted."""
+    model = random_mdp(2, 2, 3, rng=0)
+    tree = build_history_tree(visit_count_embedding(model))
+    with pytest.raises(InvalidParameterError, match=r"actions in \[0, 1\]"):
+        HistoryPolicy.from_markov(tree, np.full((3, 2), 2))
+    pol = HistoryPolicy.from_markov(tree, np.full((3, 2), 1))
+    assert pol.dag().actions[2].max() == 1
+
+
+def test_uniform_policy_nested_cvar_by_brute_force_over_histories():
+    """Nested CVaR of the uniformly random policy (alpha = 0.3 < 1), by recursion over the
+    un-merged history tree: V_H = <w, phi(xi)>, V_h(xi) = CVaR over the joint atoms
+    (a, s') with mass P_h(s'|s, a) / A of V_{h+1}(xi, a, s'), then CVaR over mu (_cvar:
+    the greedy lower tail, independent of riskrl)."""
+    model = random_mdp(3, 2, 3, rng=0)
+    emb = visit_count_embedding(model)
+    w = np.random.default_rng(5).normal(size=emb.dim)
+    S, A, H, alpha = 3, 2, 3, 0.3
+
+    def value(h, states, actions):
+        if h == H:
+            return w @ emb((np.array(states), np.array(actions)))
+        s = states[-1]
+        vals, probs = [], []
+        for a in range(A):
+            for s2 in range(S):
+                vals.append(value(h + 1, [*states, s2], [*actions, a]))
+                probs.append(model.P[h, s, a, s2] / A)
+        return _cvar(vals, probs, alpha)
+
+    mu = model.initial_distribution
+    expect = _cvar([value(0, [s], []) for s in range(S)], mu, alpha)
+    got = uniform_policy_value(model, w, emb, "nested", alpha)
+    assert got == pytest.approx(expect, abs=1e-12)
+
+
+def test_tree_lookup_of_a_statistic_beyond_the_last_key():
+    """H = 1 visit counts on S = A = 2: level 1 holds the 4 unit vectors (keys 1, 2, 4, 8 in
+    radix 2). (0, 0, 0, 2) encodes to 16, past every key: absent, -1 (not an IndexError);
+    (0, 0, 0, 0) (key 0, before every key) is absent too; a present row gets its index."""
+    tree = build_history_tree(visit_count_embedding(random_mdp(2, 2, 1, rng=0)))
+    assert tree.keys is not None
+    np.testing.assert_array_equal(tree.lookup(1, [[0, 0, 0, 2]]), [-1])
+    np.testing.assert_array_equal(tree.lookup(1, [[0, 0, 0, 0]]), [-1])
+    np.testing.assert_array_equal(tree.lookup(1, [[0, 0, 0, 1], [0, 0, 0, 2], [1, 0, 0, 0]]),
+                                  [3, -1, 0])

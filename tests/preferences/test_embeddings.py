@@ -150,3 +150,23 @@ def test_capped_counts_that_cannot_reach_the_cap_are_additive():
     for emb in (capped_visit_embedding(MODEL, cap=3), visited_indicator_embedding(MODEL)):
         assert not emb.is_additive
         assert (emb.batch(S, A) != counts.batch(S, A)).any()
+
+
+def test_visit_count_statistic_bound_keeps_distinct_counts_apart():
+    """Counts lie in 0..H, so stat_bound must be H + 1 (the radix of the tree's keys).
+    H = 1, S = A = 2: the 4 one-step histories have distinct counts (unit vectors), 4 leaves.
+    S = 3, A = 2, H = 4: the leaves are the count vectors of 4 visits over 6 cells, C(9, 5) =
+    126 of them, also counted directly over all 6^4 (s, a) sequences."""
+    import itertools
+    from math import comb
+
+    from riskrl.planning.trajectory import build_history_tree
+
+    small = visit_count_embedding(random_mdp(2, 2, 1, rng=0))
+    assert build_history_tree(small).n_nodes(1) == 4
+    emb = visit_count_embedding(MODEL)
+    seqs = np.array(list(itertools.product(range(6), repeat=4)))  # cells c = s * A + a
+    direct = {tuple(np.bincount(c, minlength=6)) for c in seqs}
+    assert len(direct) == comb(9, 5) == 126
+    assert build_history_tree(emb).n_nodes(4) == 126
+    assert small.stat_bound == 2 and emb.stat_bound == 5

@@ -193,3 +193,35 @@ def test_measures_are_immutable_after_construction():
     import pickle
 
     assert copy.deepcopy(rho) == rho and pickle.loads(pickle.dumps(EVaR(0.2))) == EVaR(0.2)
+
+
+def test_weights_summing_below_one_are_rejected():
+    """The sum check is two-sided: weights summing to 0.5 are an error, not renormalised."""
+    with pytest.raises(InvalidParameterError, match=r"must sum to 1 .* Got a sum of 0\.5 instead"):
+        CVaR(0.5)([1.0, 2.0], weights=[0.25, 0.25])
+    with pytest.raises(InvalidParameterError, match=r"Got a sum of 0\.9"):
+        CVaR(0.2)(V, W * 0.9)
+
+
+@pytest.mark.parametrize(
+    ("spec", "expected"),
+    [
+        ("ES:0.1", CVaR(0.1)),
+        ("es:0.1", CVaR(0.1)),
+        (" Es : 0.25 ", CVaR(0.25)),
+        ("CVaR:0.1", CVaR(0.1)),
+        ("Mean-Variance:2", MeanVariance(2.0)),
+        ("SemiDeviation:0.5:2", MeanSemideviation(0.5, 2.0)),
+    ],
+)
+def test_risk_string_names_and_aliases_are_case_insensitive(spec, expected):
+    assert risk_measure(spec) == expected
+
+
+def test_alias_lookup_for_mean_and_worst():
+    from riskrl.risk import Expectation, WorstCase
+
+    for spec in ("EXPECTATION", "Neutral", "mean"):
+        assert risk_measure(spec) == Expectation()
+    for spec in ("MIN", "WorstCase", "Worst-Case", "worst"):
+        assert risk_measure(spec) == WorstCase()
