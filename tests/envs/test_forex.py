@@ -249,7 +249,7 @@ def test_bad_simulator_inputs_raise(train_env):
         ((good, [1, 0], 2), "actions.*shape \\(1,\\)"),
         ((good, [1.0], 2), "actions.*int array"),
         ((good, [2], 2), "0 \\(sell\\) or 1 \\(buy\\)"),
-        ((good, [1], 0), "'m'.*>= 1"),
+        ((good, [1], 0), r"'m'.*int in \[1, inf\)"),
     ]
     with pytest.raises(InvalidParameterTypeError, match="actions.*int array"):
         train_env.sample_transitions(good, np.array([1.0]), 2, rng)

@@ -5,8 +5,9 @@ Estimator-style, after scikit-learn: ``__init__`` stores its arguments and compu
 any numerics and sets learned state in attributes ending with ``_``. Unlike scikit-learn, the
 same checks also run when an agent is constructed (fail fast: ``RAUCB(env, kernel="foo")``
 raises at once, as ``RAUCB(env, kernel="foo").learn(1)`` does), so a bad value never waits
-for a long run; ``learn`` repeats them for values changed by ``set_params``. ``get_params()`` comes from the signature, so the experiment
-runner can clone and sweep any agent. ``save`` writes the parameters as JSON and the learned
+for a long run; ``learn`` repeats them for values changed by ``set_params``.
+``get_params()`` comes from the signature, so the experiment runner can clone and sweep any
+agent. ``save`` writes the parameters as JSON and the learned
 arrays as ``.npz`` (no pickle); ``load`` rebuilds the agent from both.
 """
 
@@ -150,6 +151,7 @@ class BaseAgent:
 
     _parameter_constraints: ClassVar[dict[str, list]] = {}
     _state_attributes: ClassVar[tuple[str, ...]] = ()
+    _not_saved_params: ClassVar[tuple[str, ...]] = ("env", "model")
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         """Run ``_validate_params`` once the most derived ``__init__`` has stored every
@@ -166,7 +168,6 @@ class BaseAgent:
                 self._validate_params()
 
         cls.__init__ = __init__  # type: ignore[method-assign]
-    _not_saved_params: ClassVar[tuple[str, ...]] = ("env", "model")
 
     def get_params(self) -> dict[str, Any]:
         """The constructor parameters, read from the signature (sklearn's contract)."""

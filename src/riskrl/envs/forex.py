@@ -16,7 +16,14 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from riskrl._validation import Interval, NoneOk, StrOptions, check_random_state, validate_params
+from riskrl._validation import (
+    Interval,
+    NoneOk,
+    StrOptions,
+    check_random_state,
+    validate_parameter,
+    validate_params,
+)
 from riskrl.envs._base import check_reset_options
 from riskrl.envs._forex_data import forex_features, lag_weights, load_bars, training_library
 from riskrl.errors import EpisodeEndedError, InvalidParameterError, InvalidParameterTypeError
@@ -408,12 +415,8 @@ class ForexTradingEnv(gymnasium.Env):
                 "actions of ForexTradingEnv.sample_transitions must be 0 (sell) or 1 (buy). "
                 f"Got {np.unique(actions[(actions != 0) & (actions != 1)]).tolist()!r}."
             )
-        if isinstance(m, bool) or not isinstance(m, Integral | np.integer) or m < 1:
-            raise (InvalidParameterError if isinstance(m, Real) and not isinstance(m, bool)
-                   else InvalidParameterTypeError)(
-                f"The 'm' parameter of ForexTradingEnv.sample_transitions must be an int >= 1. "
-                f"Got {m!r} instead."
-            )
+        validate_parameter("m", m, [Interval(Integral, 1, None)],
+                           "ForexTradingEnv.sample_transitions")
         if step is not None and (
             isinstance(step, bool)
             or not isinstance(step, Integral | np.integer)

@@ -197,8 +197,8 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
     arXiv:2102.05371.
     """
 
-    # HalfCheetah-v5's (frame_skip 5: 20 frames a second); the instance copies its MuJoCo
-    # env's own, so that gymnasium.make(..., render_mode="rgb_array") knows the modes before
+    # HalfCheetah-v5's (frame_skip 5: 20 frames a second), on the class so that
+    # gymnasium.make(..., render_mode=...) finds them; each instance copies its MuJoCo env's
     metadata = {"render_modes": ["human", "rgb_array", "depth_array", "rgbd_tuple"],
                 "render_fps": 20}
     _parameter_constraints = {
