@@ -159,6 +159,8 @@ def validate_parameter(name: str, value: Any, constraints: list, owner: str) -> 
     for c in constraints:
         if isinstance(c, StrOptions) and isinstance(value, str):
             hint = did_you_mean(value, c.options)
+        elif hasattr(c, "hint"):  # a constraint that can say why (e.g. a risk string's parse)
+            hint = c.hint(value) or hint
     msg = f"The {name!r} parameter of {owner} must be {allowed}. Got {value!r} instead.{hint}"
     # a TypeError where only numbers are allowed and the value is none (a str included)
     numeric = any(isinstance(c, Interval) for c in constraints)

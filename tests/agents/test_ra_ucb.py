@@ -674,6 +674,10 @@ class _BrokenSimulator(SyntheticMDP):
             return ns, np.where(rw > -1, np.nan, rw), tm
         if self.fault == "outside":
             return ns, 100 * rw + 5, tm
+        if self.fault == "two":
+            return ns, rw
+        if self.fault == "nan_states":
+            return np.where(ns > -1, np.nan, ns), rw, tm
         return ns, rw, tm
 
     def step(self, action):
@@ -690,6 +694,10 @@ class _BrokenSimulator(SyntheticMDP):
     ("outside", r"sample_transitions returned a reward outside the env's reward_bounds "
                 r"\(0\.0, 1\.0\): 5\.0"),
     ("nan_step", r"_BrokenSimulator\.step returned a non-finite reward: nan"),
+    ("two", r"_BrokenSimulator\.sample_transitions broke the weak-simulator contract: it must "
+            r"return a tuple \(next_states, rewards, terminated\)\. Got tuple of length 2"),
+    ("nan_states", r"_BrokenSimulator\.sample_transitions returned non-finite next_states "
+                   r"\(e\.g\. nan\): RAUCB needs finite states"),
 ])
 def test_a_broken_weak_simulator_is_named(fault, match):
     """The contract of riskrl.envs._base, checked on what the env returns (a short batch gave
@@ -697,6 +705,18 @@ def test_a_broken_weak_simulator_is_named(fault, match):
     env = _BrokenSimulator(fault, horizon=3)
     with pytest.raises(InvalidParameterError, match=match):
         RAUCB(env, n_samples=5, length_scale=0.3).learn(3)
+
+
+@pytest.mark.parametrize("horizon", [2.5, 0, -1, True, "3", None])
+def test_an_unusable_horizon_is_refused(horizon):
+    """A float horizon was truncated for the clip while the env ran on; 0 'learned' nothing
+    and -1 gave a raw IndexError."""
+    env = SyntheticMDP(horizon=3)
+    env.horizon = horizon
+    for make in (lambda: RAUCB(env, n_samples=2), lambda: KOVI(env)):
+        with pytest.raises(InvalidParameterError, match=r"needs the env's horizon to be an int "
+                                                        rf">= 1 .* horizon={horizon!r}"):
+            make()
 
 
 @pytest.mark.parametrize("bounds", [(1.0, -1.0), (0.0, np.inf), (np.nan, 1.0), ("a", 1.0)])

@@ -190,3 +190,15 @@ def test_trajectory_score_sees_every_observation_and_action():
 def test_score_options_are_checked(kwargs, match):
     with pytest.raises(InvalidParameterError, match=match):
         evaluate_policy(CoinEnv(), lambda o, s: 0, 2, **kwargs)
+
+
+@pytest.mark.parametrize("bad", [7, -1, 2, True, 1.0, np.array([0, 1]), "1", None])
+def test_evaluate_policy_refuses_an_action_outside_a_discrete_space(bad):
+    """CoinEnv does not check its actions: 7 was played (reward + 7) without a word."""
+    env = CoinEnv()
+    with pytest.raises(InvalidParameterError, match=r"returned the action .* at step 1 of "
+                                                    r"episode 0: .* must be an int in \[0, 1\]"):
+        evaluate_policy(env, lambda o, s: bad if s == 1 else 0, 2, seed=0)
+    for good in (1, np.int64(1), np.array(1), np.uint8(1)):
+        out = evaluate_policy(env, lambda o, s, g=good: g, 2, seed=0)
+        np.testing.assert_array_equal(out, evaluate_policy(env, lambda o, s: 1, 2, seed=0))

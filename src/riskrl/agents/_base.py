@@ -28,7 +28,7 @@ import numpy as np
 
 from riskrl._io import read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
-from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
+from riskrl.errors import InvalidParameterError, InvalidParameterTypeError, UnknownNameError
 
 __all__ = ["BaseAgent", "History", "greedy_with_priority"]
 
@@ -234,7 +234,10 @@ class BaseAgent:
         ``Distortion(g)`` or a measure of your own) cannot be saved in plain formats;
         ``params.json`` records their ``repr`` and they are passed back by name, e.g.
         ``RAUCB.load(path, env, risk=MixedCVaR(0.1, 0.5))`` (a warning says when its repr
-        differs from the recorded one).
+        differs from the recorded one). A measure of your own with a ``_spec_name`` is saved
+        in its string form; where that does not parse (its class, defined in a script, is
+        not defined in this process), define or import the class first or pass it back the
+        same way.
         """
         path = Path(path)
         meta, state = _read_saved(path, cls.__name__)
@@ -244,7 +247,28 @@ class BaseAgent:
             )
         recorded = {k: v[_NOT_SAVED] for k, v in meta["params"].items()
                     if isinstance(v, dict) and set(v) == {_NOT_SAVED}}
-        extra = sorted(set(unsaved) - set(recorded))
+        parsed, unparsed = {}, {}
+        for k, v in meta["params"].items():
+            if k in recorded:
+                continue
+            try:
+                parsed[k] = cls._param_from_json(k, v)
+            except UnknownNameError as exc:  # e.g. a measure of a script's own ('__main__')
+                unparsed[k] = (v, exc)
+        for k, (v, exc) in unparsed.items():
+            if k not in unsaved:
+                raise InvalidParameterError(
+                    f"{cls.__name__}.load: {str(path / 'params.json')!r} records {k}={v!r}, "
+                    f"which does not parse here ({exc}). Define or import its class first, or "
+                    f"pass it back: {cls.__name__}.load(path, env, {k}=...).") from None
+            value = unsaved[k]
+            spec = value.spec_string() if hasattr(value, "spec_string") else None
+            if spec != v:
+                warnings.warn(
+                    f"{cls.__name__}.load: the {k!r} passed back, {value!r}, differs from "
+                    f"the saved agent's {v!r}.", UserWarning, stacklevel=2)
+            parsed[k] = value
+        extra = sorted(set(unsaved) - set(recorded) - set(unparsed))
         if extra:
             raise InvalidParameterError(
                 f"{cls.__name__}.load takes back only the parameters that could not be saved "
@@ -259,12 +283,11 @@ class BaseAgent:
                 f"{cls.__name__}.load(path, env, "
                 + ", ".join(f"{k}=..." for k in missing) + ").")
         for name, value in unsaved.items():
-            if repr(value) != recorded[name]:
+            if name in recorded and repr(value) != recorded[name]:
                 warnings.warn(
                     f"{cls.__name__}.load: the {name!r} passed back, {value!r}, differs from "
                     f"the saved agent's {recorded[name]}.", UserWarning, stacklevel=2)
-        params = {k: unsaved[k] if k in recorded else cls._param_from_json(k, v)
-                  for k, v in meta["params"].items()}
+        params = {k: unsaved[k] if k in recorded else parsed[k] for k in meta["params"]}
         first = next(iter(_init_parameter_names(cls)), None)
         if first in cls._not_saved_params:
             params[first] = env

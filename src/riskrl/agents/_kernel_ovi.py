@@ -151,6 +151,11 @@ class KernelOVI(BaseAgent):
                 raise InvalidParameterError(
                     f"{self._owner} needs an environment declaring {attr!r} (the horizon H and "
                     f"the per-step reward bounds); {type(base).__name__} has none.")
+        H = base.horizon
+        if isinstance(H, (bool, np.bool_)) or not isinstance(H, (int, np.integer)) or H < 1:
+            raise InvalidParameterError(
+                f"{self._owner} needs the env's horizon to be an int >= 1 (the number of "
+                f"steps H of an episode); {type(base).__name__} declares horizon={H!r}.")
         try:
             r_min, r_max = (float(b) for b in base.reward_bounds)
         except (TypeError, ValueError):
@@ -350,8 +355,13 @@ class KernelOVI(BaseAgent):
     def _simulate(self, raw: np.ndarray, actions: np.ndarray, h: int):
         base = self._base_env()
         m = self._m()
-        ns, rw, tm = base.sample_transitions(raw, actions, m, self._sim_rng, step=h)
-        ns, rw, tm = np.asarray(ns), np.asarray(rw), np.asarray(tm)
+        out = base.sample_transitions(raw, actions, m, self._sim_rng, step=h)
+        if not isinstance(out, tuple | list) or len(out) != 3:
+            raise InvalidParameterError(
+                f"{type(base).__name__}.sample_transitions broke the weak-simulator contract: "
+                "it must return a tuple (next_states, rewards, terminated). Got "
+                f"{type(out).__name__}{f' of length {len(out)}' if isinstance(out, tuple | list) else ''}.")
+        ns, rw, tm = (np.asarray(x) for x in out)
         self._check_draws(ns, rw, tm, len(raw), m, "sample_transitions")
         if not self._can_terminate and tm.any():
             self._refuse_termination("sample_transitions")
@@ -369,6 +379,11 @@ class KernelOVI(BaseAgent):
                 f"it must return next_states of shape {shape}, rewards of shape {(n, m)} and "
                 f"bool terminated of shape {(n, m)}. Got {ns.shape}, {rw.shape} and "
                 f"{tm.dtype} {tm.shape}.")
+        if ns.dtype.kind == "f" and not np.isfinite(ns).all():
+            raise InvalidParameterError(
+                f"{env}.{where} returned non-finite next_states (e.g. "
+                f"{float(ns[~np.isfinite(ns)].flat[0])!r}): {self._owner} needs finite states "
+                "for its kernel.")
         self._check_rewards(rw, where)
 
     def _check_rewards(self, rw: Any, where: str) -> None:

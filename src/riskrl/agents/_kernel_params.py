@@ -31,6 +31,17 @@ class RiskConstraint:
         # an instance, not the class itself (CVaR has is_coherent and is callable too)
         return not isinstance(value, type) and callable(value) and hasattr(value, "is_coherent")
 
+    def hint(self, value: Any) -> str:
+        """Why a string does not parse (the parser's own message), else nothing."""
+        if isinstance(value, str):
+            from riskrl.risk import risk_measure
+
+            try:
+                risk_measure(value)
+            except ValueError as exc:
+                return f" {exc}"
+        return ""
+
     def __str__(self) -> str:
         return "a riskrl.risk measure (e.g. CVaR(0.1)) or its string form (e.g. 'cvar:0.1')"
 

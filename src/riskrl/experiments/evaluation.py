@@ -20,6 +20,7 @@ from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
 from riskrl._validation import InstanceOf, Interval, validate_parameter
 from riskrl.errors import InvalidParameterError
@@ -116,12 +117,16 @@ def evaluate_policy(
         max_steps = getattr(getattr(env, "unwrapped", env), "horizon", None)
     out = np.empty(int(n_episodes), dtype=np.float64)
     record = trajectory_score is not None
+    space = getattr(env, "action_space", None)
+    discrete = space if isinstance(space, spaces.Discrete) else None
     for i, s in enumerate(seeds):
         obs, info = env.reset(seed=int(s))
         total, step, done = 0.0, 0, False
         observations, actions = [obs], []
         while not done:
             action = act(obs, step)
+            if discrete is not None:  # (an env of one's own may not check its actions)
+                _check_discrete_action(action, discrete, step, i)
             obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             step += 1
@@ -134,6 +139,16 @@ def evaluate_policy(
         else:
             out[i] = total if score is None else float(score(total, info))
     return out
+
+
+def _check_discrete_action(action: Any, space: Any, step: int, episode: int) -> None:
+    a = np.asarray(action)
+    lo = int(space.start)
+    if a.size != 1 or a.dtype.kind not in "iu" or not lo <= int(a.reshape(())) < lo + int(space.n):
+        raise InvalidParameterError(
+            f"The policy passed to evaluate_policy returned the action {action!r} at step "
+            f"{step} of episode {episode}: the env's action space is {space}, so it must be "
+            f"an int in [{lo}, {lo + int(space.n) - 1}].")
 
 
 def _as_returns(returns: Any, name: str = "returns") -> np.ndarray:

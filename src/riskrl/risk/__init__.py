@@ -23,13 +23,14 @@ Measures: Expectation, CVaR, EVaR, WorstCase, Distortion(g), WangTransform,
 PowerDistortion, MeanSemideviation (coherent); VaR, EntropicRisk, MeanVariance (not).
 ``check_risk_measure(rho, rng)`` checks any measure against the contract; the docstring
 of :class:`RiskMeasure` shows how to write one (``Interval`` and ``StrOptions`` state the
-allowed parameter values).
+allowed parameter values); one that sets its own ``_spec_name`` also gets a string form
+(``registered_measures``), for configs, the CLI and saved agents.
 """
 
 from __future__ import annotations
 
 from riskrl._validation import Interval, StrOptions
-from riskrl.risk._base import RiskMeasure
+from riskrl.risk._base import RiskMeasure, registered_measures
 from riskrl.risk._checks import RISK_MEASURE_CHECKS, check_risk_measure
 from riskrl.risk._distortion import Distortion, PowerDistortion, WangTransform
 from riskrl.risk._evar import EVaR
@@ -53,6 +54,7 @@ __all__ = [
     "EntropicRisk",
     "MeanVariance",
     "risk_measure",
+    "registered_measures",
     "RISK_FORMS",
     "check_risk_measure",
     "RISK_MEASURE_CHECKS",

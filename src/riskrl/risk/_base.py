@@ -164,6 +164,22 @@ def as_batch(
     return v, w / total[..., None]
 
 
+def _checked(x: Any, vshape: tuple, owner: str, method: str) -> NDArray[np.float64]:
+    """The result of a measure's ``_value`` / ``_envelope`` on values of shape ``vshape``
+    (atoms last) as float64, refused when its shape is wrong or it holds a NaN (a measure of a
+    user's own, typically)."""
+    out = np.asarray(x, dtype=np.float64)
+    want, what = ((vshape[:-1], "one value per row") if method == "_value"
+                  else (vshape, "one weight per atom"))
+    if out.shape != want:
+        raise InvalidParameterError(
+            f"{owner}.{method} returned shape {out.shape} for values of shape {vshape} (atoms "
+            f"last); it must return shape {want} ({what}).")
+    if np.isnan(out).any():
+        raise InvalidParameterError(f"{owner}.{method} returned NaN for finite values.")
+    return out
+
+
 def _unwrap(x: NDArray[np.float64]) -> NDArray[np.float64] | np.float64:
     return x[()] if x.ndim == 0 else x
 
@@ -188,9 +204,12 @@ class RiskMeasure:
       ``(q * v).sum(-1) == _value(v, w, owner)``, the minimiser of its dual representation;
     - ``is_coherent = False`` for a non-coherent one, and ``_axioms`` (a frozenset among
       ``"monotone"``, ``"translation"``, ``"homogeneous"``, ``"concave"``, ``"averse"``) when
-      it satisfies only some; ``_spec_name`` (e.g. ``"mix"``) gives it a string form made of
-      its float parameters, which learners need to ``save`` it (else pass it back to
-      ``load``).
+      it satisfies only some; ``_spec_name`` (e.g. ``"mix"``, lower case, not one of
+      riskrl's names) registers it for :func:`riskrl.risk.risk_measure` and gives it a
+      string form made of its float parameters, ``"mix:0.1:0.5"``, or
+      ``"mymodule:mix:0.1:0.5"`` when the class lives in an importable module (a fresh
+      process, the CLI or a sweep worker, imports it): learners ``save`` it in that form.
+      Without one, ``params.json`` records its ``repr`` and ``load`` takes it back by name.
 
     >>> import numpy as np
     >>> from numbers import Real
@@ -224,6 +243,14 @@ class RiskMeasure:
     _parameter_constraints: ClassVar[dict[str, list]] = {}
     _spec_name: ClassVar[str | None] = None
     _axioms: ClassVar[frozenset[str]] = COHERENT_AXIOMS
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """A class that sets its own ``_spec_name`` is registered under it, so that
+        :func:`riskrl.risk.risk_measure` parses its string form (see :func:`registered_measures`)."""
+        super().__init_subclass__(**kwargs)
+        name = cls.__dict__.get("_spec_name")
+        if name is not None:
+            _register(cls, name)
 
     def _validate(self) -> None:
         validate_params(self)
@@ -270,7 +297,7 @@ class RiskMeasure:
         """
         owner = self._owner()
         v, w = as_batch(values, weights, axis, owner)
-        return _unwrap(self._value(v, w, owner))
+        return _unwrap(_checked(self._value(v, w, owner), v.shape, owner, "_value"))
 
     def envelope(
         self, values: ArrayLike, weights: ArrayLike | None = None, axis: int = -1
@@ -297,7 +324,7 @@ class RiskMeasure:
                 f"Use a coherent measure such as CVaR(alpha) or EVaR(alpha)."
             )
         v, w = as_batch(values, weights, axis, owner)
-        q = self._envelope(v, w, owner)
+        q = _checked(self._envelope(v, w, owner), v.shape, owner, "_envelope")
         return np.moveaxis(q, -1, axis)
 
     def spec_string(self) -> str:
@@ -310,13 +337,22 @@ class RiskMeasure:
                 f"{self!r} has no string form; build it in Python instead."
             )
         sig = inspect.signature(type(self).__init__).parameters
-        args = [float(getattr(self, name)) for name in _init_parameter_names(type(self))]
+        try:
+            args = [float(getattr(self, name)) for name in _init_parameter_names(type(self))]
+        except (TypeError, ValueError):
+            raise InvalidParameterTypeError(
+                f"{self!r} has a string form only for float parameters; build it in Python "
+                "instead.") from None
         defaults = [sig[name].default for name in _init_parameter_names(type(self))]
         while args and defaults[len(args) - 1] is not inspect.Parameter.empty and float(
             defaults[len(args) - 1]
         ) == args[-1]:
             args.pop()
-        return ":".join([self._spec_name, *(repr(a) for a in args)])
+        head = [self._spec_name]
+        module = type(self).__module__
+        if not (module == "riskrl" or module.startswith("riskrl.") or module == "__main__"):
+            head.insert(0, module)  # 'module:name:...', importable in a fresh process
+        return ":".join([*head, *(repr(a) for a in args)])
 
     def get_params(self) -> dict[str, Any]:
         """The constructor parameters, read from the signature."""
@@ -336,10 +372,15 @@ class RiskMeasure:
 
     # --- to implement -----------------------------------------------------------------------
     def _value(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
-        raise NotImplementedError
+        raise NotImplementedError(
+            f"{type(self).__name__} defines no _value(v, w, owner), the risk of each row of "
+            "v (see the recipe in RiskMeasure's docstring).")
 
     def _envelope(self, v: NDArray, w: NDArray | None, owner: str) -> NDArray:
-        raise NotImplementedError
+        raise NotImplementedError(
+            f"{type(self).__name__} is coherent (the default) but defines no "
+            "_envelope(v, w, owner), the minimiser of its dual representation: implement it, "
+            "or set is_coherent = False (and _axioms) if the measure is not coherent.")
 
 
 def sort_atoms(
@@ -375,3 +416,47 @@ def float_param(x: Any) -> Any:
         except OverflowError:  # an int beyond the range of a float: validation rejects it
             return x
     return x
+
+
+_REGISTRY: dict[str, type[RiskMeasure]] = {}
+"""Measures of other packages and users, by ``_spec_name`` (lower case): see ``_register``."""
+
+
+
+def _register(cls: type[RiskMeasure], name: Any) -> None:
+    """Record a subclass under its ``_spec_name`` (riskrl's own measures are in the parser's
+    table). A redefinition of the same class (same module and name: a re-run notebook cell)
+    replaces it; another class may not take a name in use."""
+    if cls.__module__.startswith("riskrl."):
+        return
+    if not isinstance(name, str) or not name or any(c in name for c in ": \t\n") or (
+            name.strip().lower() != name):
+        raise InvalidParameterTypeError(
+            f"{cls.__name__}._spec_name must be a non-empty lower-case string without ':' or "
+            f"spaces (the name of its string form 'name:param:...'). Got {name!r}.")
+    from riskrl.risk._parse import builtin_names
+
+    if name in builtin_names():
+        raise InvalidParameterError(
+            f"{cls.__name__}._spec_name {name!r} is the name of one of riskrl's own measures; "
+            "choose another.")
+    old = _REGISTRY.get(name)
+    if old is not None and (old.__module__, old.__qualname__) != (cls.__module__,
+                                                                   cls.__qualname__):
+        raise InvalidParameterError(
+            f"{cls.__name__}._spec_name {name!r} is already taken by "
+            f"{old.__module__}.{old.__qualname__}; choose another.")
+    _REGISTRY[name] = cls
+
+
+def registered_measures() -> dict[str, type[RiskMeasure]]:
+    """The measures of other packages and users that ``risk_measure`` parses, by name.
+
+    A subclass of :class:`RiskMeasure` that sets its own ``_spec_name`` is registered when
+    its class is defined; ``risk_measure("name:p1:p2")`` then builds it from its float
+    parameters in ``__init__`` order, and ``risk_measure("module:name:p1")`` first imports
+    ``module`` (for a fresh process: the CLI, sweep workers, ``load``), as Gymnasium does
+    with ``module:EnvName-v0`` ids. ``spec_string()`` writes that form for classes defined
+    in an importable module (the bare form for ``__main__``).
+    """
+    return dict(_REGISTRY)

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import importlib
+import inspect
+
+from riskrl._validation import _init_parameter_names
 from riskrl.errors import (
     InvalidParameterError,
     InvalidParameterTypeError,
     UnknownNameError,
     did_you_mean,
 )
-from riskrl.risk._base import RiskMeasure
+from riskrl.risk._base import RiskMeasure, registered_measures
 
 __all__ = ["risk_measure", "RISK_FORMS", "RISK_FORM_DESCRIPTIONS"]
 
@@ -44,6 +48,11 @@ _ALIASES = {
 }
 
 
+def builtin_names() -> frozenset[str]:
+    """The names and aliases of riskrl's own measures (other measures may not take them)."""
+    return frozenset(_table()) | frozenset(_ALIASES)
+
+
 RISK_FORMS = (
     "mean", "cvar:ALPHA", "var:ALPHA", "worst", "evar:ALPHA", "wang:LAM", "power:GAMMA",
     "semidev:KAPPA[:ORDER]", "entropic:THETA", "meanvar:LAM",
@@ -76,6 +85,9 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
         ``"wang:LAM"``, ``"power:GAMMA"``, ``"semidev:KAPPA[:ORDER]"``, ``"entropic:THETA"``,
         ``"meanvar:LAM"`` (case-insensitive; aliases ``expectation``, ``min``, ``es``). A
         RiskMeasure is returned as is. ``risk_measure(rho.spec_string()) == rho``.
+        Measures of your own: ``"name:P1:P2"`` once their class (a RiskMeasure that sets its
+        own ``_spec_name``) is defined, or ``"module:name:P1"``, which imports ``module``
+        first (see :func:`riskrl.risk.registered_measures`).
 
     Returns
     -------
@@ -88,17 +100,17 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
             f"A risk measure must be given as a string such as 'cvar:0.1' or a RiskMeasure. "
             f"Got {spec!r} of type {type(spec).__name__} instead."
         )
-    table = _table()
     name, *args = [part.strip() for part in spec.strip().split(":")]
     key = _ALIASES.get(name.lower(), name.lower())
-    if key not in table:
-        hint = did_you_mean(name.lower(), [*table, *_ALIASES])
-        raise UnknownNameError(
-            f"Unknown risk measure {spec!r}.{hint} Valid forms are: {', '.join(RISK_FORMS)} "
-            f"(e.g. 'cvar:0.1')."
-        )
-    cls, params, required = table[key]
-    form = next(f for f in RISK_FORMS if f.split(":")[0] == key)
+    if key in _table():
+        cls, params, required = _table()[key]
+        form = next(f for f in RISK_FORMS if f.split(":")[0] == key)
+    else:
+        cls, key, args = _registered(spec, name, args)
+        params = _init_parameter_names(cls)
+        sig = inspect.signature(cls.__init__).parameters
+        required = sum(sig[p].default is inspect.Parameter.empty for p in params)
+        form = ":".join([key, *(p.upper() for p in params)])
     if not required <= len(args) <= len(params):
         raise InvalidParameterError(
             f"The risk measure {spec!r} must have the form {form!r} "
@@ -114,3 +126,35 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
                 f"Got {text!r} instead."
             ) from None
     return cls(*values)
+
+
+def _unknown(spec: str, name: str, extra: str = "", own_only: bool = False
+             ) -> UnknownNameError:
+    own = sorted(registered_measures())
+    hint = did_you_mean(name.lower(), own if own_only else [*_table(), *_ALIASES, *own])
+    more = f" Also registered: {', '.join(own)}." if own else ""
+    return UnknownNameError(
+        f"Unknown risk measure {spec!r}.{extra}{hint} Valid forms are: {', '.join(RISK_FORMS)} "
+        f"(e.g. 'cvar:0.1').{more} Your own measure (a RiskMeasure with its own _spec_name) "
+        "parses once its class is defined, or as 'module:name:...' (module imported first).")
+
+
+def _registered(spec: str, name: str, args: list[str]) -> tuple[type[RiskMeasure], str, list]:
+    """The class of a registered measure: ``name`` itself, or ``module:name`` (imported)."""
+    own = registered_measures()
+    if name.lower() in own:
+        return own[name.lower()], name.lower(), args
+    if not args or not name or not all(p.isidentifier() for p in name.split(".")):
+        raise _unknown(spec, name)
+    try:
+        importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and name.startswith(exc.name):
+            raise _unknown(spec, name) from None  # not a module: a misspelt measure
+        raise
+    own = registered_measures()
+    sub = args[0].lower()
+    if sub not in own:
+        raise _unknown(spec, args[0], f" Module {name!r} was imported but registers no "
+                                      f"measure {args[0]!r}.", own_only=True)
+    return own[sub], sub, args[1:]
