@@ -197,3 +197,48 @@ def test_halfcheetah_table_clips_the_penalty_fraction_interval():
     assert row["penalty_fraction"] == pytest.approx(1 / 6)
     assert 1 / 6 - half < 0 and row["penalty_fraction_lo"] == 0.0
     assert row["penalty_fraction_hi"] == pytest.approx(1 / 6 + half)
+
+
+def test_a_reproduction_refuses_a_folder_of_other_content(tmp_path):
+    """reproduce wrote its results.parquet over a sweep's without a word, and riskrl plot
+    then crashed on it with KeyError: 'env'."""
+    from riskrl._io import read_json
+    from riskrl.errors import InvalidParameterError
+    from riskrl.experiments.reproductions import MARKER, prepare_reproduction_dir
+    from riskrl.experiments.report import plot_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.toml").write_text("algo = 'kovi'\n")
+    (run / "results.parquet").write_bytes(b"the sweep's")
+    fn = get_reproduction("ra-pbrl-static")
+    with pytest.raises(InvalidParameterError, match=r"holds a run directory \(config.toml\); "
+                                                    r"reproduction 'ra-pbrl-static' would "
+                                                    r"overwrite"):
+        fn(run, quick=True, progress=False)
+    assert (run / "results.parquet").read_bytes() == b"the sweep's"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(InvalidParameterError, match=r"holds other files \(notes.txt\)"):
+        fn(other, quick=True, progress=False)
+    # its own earlier output is overwritten; another reproduction's is refused
+    out = prepare_reproduction_dir(tmp_path / "fig", "ra-pbrl-static", quick=True, seeds=[0])
+    meta = read_json(out / MARKER)
+    assert (meta["reproduction"], meta["quick"], meta["seeds"]) == ("ra-pbrl-static", True, [0])
+    assert {"riskrl_version", "git_revision", "python", "versions"} <= set(meta)
+    assert prepare_reproduction_dir(out, "ra-pbrl-static", quick=False, seeds=None) == out
+    assert read_json(out / MARKER)["quick"] is False
+    with pytest.raises(InvalidParameterError, match="holds the output of reproduction "
+                                                    "'ra-pbrl-static'; reproduction "
+                                                    "'ra-ucb-forex'"):
+        get_reproduction("ra-ucb-forex")(out, quick=True, progress=False)
+    with pytest.raises(InvalidParameterError, match=r"is the output of `riskrl reproduce "
+                                                    r"ra-pbrl-static`"):
+        plot_run(out)
+    import pandas as pd
+
+    pd.DataFrame({"algo": ["a"], "seed": [0]}).to_parquet(other / "results.parquet")
+    with pytest.raises(InvalidParameterError, match=r"not the table of a riskrl run .* no "
+                                                    r"column 'env', 'risk'"):
+        plot_run(other)

@@ -78,6 +78,22 @@ def _read(run_dir: Path, name: str) -> Any:
     return pd.read_parquet(path)
 
 
+def _check_run_dir(run_dir: Path) -> None:
+    """A reproduction's folder (its marker, no config.toml) is named as such."""
+    from riskrl._io import read_json
+    from riskrl.experiments.reproductions import MARKER
+
+    if (run_dir / MARKER).is_file() and not (run_dir / "config.toml").is_file():
+        name = read_json(run_dir / MARKER).get("reproduction")
+        raise InvalidParameterError(
+            f"{str(run_dir)!r} is the output of `riskrl reproduce {name}`, whose figures are "
+            "already in it (*.png); riskrl plot takes a run directory (riskrl run / sweep).")
+
+
+RUN_COLUMNS = ("algo", "env", "risk", "seed", "episode", "return", "regret")
+"""Columns of a run's results.parquet that plot_run reads."""
+
+
 def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> list[Path]:
     """Write the PNG figures of a run directory and return their paths.
 
@@ -105,7 +121,13 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
 
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir
+    _check_run_dir(run_dir)
     frame = _read(run_dir, "results.parquet")
+    missing = [c for c in RUN_COLUMNS if c not in frame.columns]
+    if missing:
+        raise InvalidParameterError(
+            f"{str(run_dir / 'results.parquet')!r} is not the table of a riskrl run (riskrl "
+            f"run / sweep): it has no column {', '.join(map(repr, missing))}.")
     if frame.empty:
         raise InvalidParameterError(f"{str(run_dir)!r} has no finished cell to plot yet.")
     paths = []

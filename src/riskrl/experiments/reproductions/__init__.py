@@ -9,11 +9,15 @@ only matters for the reproduction that needs it. Every function has the signatur
 
 and writes at least one PNG, ``results.parquet`` and a table file (``table.md`` / ``.csv``)
 into ``out_dir``, prints the table, and returns it. ``quick=True`` is the CI-sized form.
+:func:`get_reproduction` wraps it so that it first writes ``reproduction.json`` (its
+arguments and provenance, :func:`prepare_reproduction_dir`) and refuses a folder that holds
+anything but an earlier output of the same reproduction.
 :func:`save_outputs` writes the table files and the results the same way for all of them.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import os
@@ -24,7 +28,7 @@ from typing import Any
 from riskrl.errors import UnknownNameError, unknown_name
 
 __all__ = ["REPRODUCTIONS", "DESCRIPTIONS", "get_reproduction", "reproduction_available",
-           "save_outputs"]
+           "save_outputs", "check_reproduction_dir", "prepare_reproduction_dir", "MARKER"]
 
 REPRODUCTIONS: dict[str, str] = {
     "ra-ucb-navigation": "riskrl.experiments.reproductions.ra_ucb_navigation:reproduce",
@@ -74,7 +78,75 @@ def get_reproduction(name: str) -> Callable:
             f"Reproduction {name!r} is registered but its module {module!r} is not available "
             "in this installation yet."
         )
-    return getattr(importlib.import_module(module), func)
+    fn = getattr(importlib.import_module(module), func)
+
+    @functools.wraps(fn)
+    def reproduce(out_dir: str | os.PathLike, *args: Any, **kwargs: Any) -> Any:
+        check_reproduction_dir(out_dir, name)  # before any work (the function writes the
+        return fn(out_dir, *args, **kwargs)  # marker once its own arguments are checked)
+
+    return reproduce
+
+
+MARKER = "reproduction.json"
+"""What a reproduction writes first into its folder: its name, arguments and provenance."""
+
+
+def check_reproduction_dir(out_dir: str | os.PathLike, name: str) -> Path:
+    """``out_dir`` as a Path, refused (InvalidParameterError) when it is a file or holds
+    anything but an earlier output of reproduction ``name`` (:data:`MARKER` says whose)."""
+    from riskrl._io import read_json
+    from riskrl.errors import InvalidParameterError
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InvalidParameterError(f"--out {str(out)!r} exists and is not a directory.")
+    if out.is_dir() and any(out.iterdir()):
+        marker = out / MARKER
+        previous = read_json(marker).get("reproduction") if marker.is_file() else None
+        if previous != name:
+            what = (f"the output of reproduction {previous!r}" if previous is not None else
+                    "a run directory (config.toml)" if (out / "config.toml").exists() else
+                    "other files (" + ", ".join(sorted(p.name for p in out.iterdir())[:5])
+                    + ")")
+            raise InvalidParameterError(
+                f"--out {str(out)!r} holds {what}; reproduction {name!r} would overwrite its "
+                "results.parquet and tables. Choose another --out, or empty that folder.")
+    return out
+
+
+def prepare_reproduction_dir(out_dir: str | os.PathLike, name: str, *, quick: bool,
+                             seeds: list[int] | None) -> Path:
+    """Create ``out_dir`` (or check it is empty or an earlier output of the same
+    reproduction, which is then overwritten) and write :data:`MARKER` into it: the
+    reproduction, its arguments, riskrl's and the dependencies' versions, the git revision,
+    python and platform (as a run directory's ``meta.json``).
+
+    Raises
+    ------
+    InvalidParameterError
+        ``out_dir`` is a file, or holds other files: a run directory, another
+        reproduction's output or anything else (a reproduction would overwrite its
+        ``results.parquet`` and tables).
+    """
+    import platform
+    import sys
+    import time
+
+    import riskrl
+    from riskrl._io import write_json
+    from riskrl.experiments._rundir import _git_revision, _versions
+
+    out = check_reproduction_dir(out_dir, name)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / MARKER, {
+        "reproduction": name, "quick": bool(quick),
+        "seeds": None if seeds is None else [int(s) for s in seeds],
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "riskrl_version": riskrl.__version__, **_git_revision(),
+        "python": sys.version.split()[0], "platform": platform.platform(),
+        "versions": _versions()})
+    return out
 
 
 def save_outputs(out_dir: str | os.PathLike, results: Any, table: Any, *,

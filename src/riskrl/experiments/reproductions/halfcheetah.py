@@ -131,13 +131,12 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     import riskrl
     from riskrl._io import write_json, write_parquet
     from riskrl.experiments.plotting import plot_learning_curves, plot_return_histograms
-    from riskrl.experiments.reproductions import save_outputs
+    from riskrl.experiments.reproductions import prepare_reproduction_dir, save_outputs
     from riskrl.experiments.reproductions._ra_ucb_common import check_seeds
 
     cfg = copy.deepcopy(QUICK if quick else FULL)
     cfg["seeds"] = check_seeds(seeds, cfg["seeds"], "reproduce('halfcheetah')")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_reproduction_dir(out_dir, "halfcheetah", quick=quick, seeds=cfg["seeds"])
     start, cpu_start = time.perf_counter(), time.process_time()
     episodes, curves = [], []
     for seed in cfg["seeds"]:

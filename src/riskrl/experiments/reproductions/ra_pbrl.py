@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -206,8 +205,9 @@ def _reproduce(objective: str, out_dir: Any, quick: bool, seeds: Any, progress: 
     _check_embedding(embedding, owner)
     alphas = _check_alphas(alphas, owner)
     _check_arguments(owner, n_episodes, scale, plant_risky_action, workers)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from riskrl.experiments.reproductions import prepare_reproduction_dir
+
+    out = prepare_reproduction_dir(out_dir, f"ra-pbrl-{objective}", quick=quick, seeds=seeds)
     K = int(n_episodes) if n_episodes is not None else (150 if quick else 1000)
     jobs = [(objective, a, algo, s, K, scale, plant_risky_action, embedding)
             for a in alphas for s in seeds for algo in ALGORITHMS]

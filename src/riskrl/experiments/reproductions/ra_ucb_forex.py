@@ -205,8 +205,9 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     check_config(cfg, ForexConfig, "reproduce('ra-ucb-forex')")  # before anything is written
     seed_list = check_seeds(seeds, cfg.seeds, "reproduce('ra-ucb-forex')")
     cfg = dataclasses.replace(cfg, seeds=tuple(seed_list))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from riskrl.experiments.reproductions import prepare_reproduction_dir
+
+    out = prepare_reproduction_dir(out_dir, "ra-ucb-forex", quick=quick, seeds=seed_list)
     test_env, train_env = _make_env(cfg, "test"), _make_env(cfg, "train")
     jobs = [("ra-ucb", r) for r in cfg.risks] + ([("kovi", "mean")] if cfg.kovi else [])
     fixed: dict[str, Callable[[Any, int], int]] = {

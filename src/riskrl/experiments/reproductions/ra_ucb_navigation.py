@@ -368,8 +368,10 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     check_config(cfg, NavigationConfig, "reproduce('ra-ucb-navigation')")  # before anything is written
     seed_list = check_seeds(seeds, cfg.seeds, "reproduce('ra-ucb-navigation')")
     cfg = dataclasses.replace(cfg, seeds=tuple(seed_list))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from riskrl.experiments.reproductions import prepare_reproduction_dir
+
+    out = prepare_reproduction_dir(out_dir, "ra-ucb-navigation", quick=quick,
+                                   seeds=seed_list)
     env = _make_env(cfg)
     jobs = [("ra-ucb", r) for r in (*cfg.risks, *cfg.extra_risks)]
     if cfg.kovi:
