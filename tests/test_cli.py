@@ -422,3 +422,42 @@ def test_unknown_teacher_kwargs_list_w_star_too(tmp_path):
                     "--episodes", "2", "--out", str(tmp_path / "r"))
     assert result.exit_code == 2 and "Did you mean 'temperature'?" in result.output
     assert "Valid values are: link, mistake_prob, temperature, w_star." in result.output
+
+
+def test_sigterm_is_handled_as_ctrl_c(tmp_path):
+    """kill (a scheduler's time limit) ended a sweep with exit 143 and no merged table; now it
+    merges the finished cells and says how to resume, as Ctrl-C does."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "riskrl.cli", "run", "--algo", "kovi", "--env",
+         "riskrl/TabularMDP-v0", "--env-kwargs", "model=random,S=3,A=2,H=3", "--episodes",
+         "300", "--n-seeds", "200", "--out", str(out), "--quiet", "--no-save-agent"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((out / "cells").glob("*.parquet"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Interrupted: finished cells are saved" in err and "Traceback" not in err
+    frame = pd.read_parquet(out / "results.parquet")
+    finished = len(list((out / "cells").glob("*.parquet")))
+    assert 2 <= finished < 200 and frame["seed"].nunique() == finished
+
+
+def test_warnings_print_as_one_plain_line(tmp_path):
+    """A warning printed its file, line number and source line; and on forex (per-step
+    rewards of order 1e-3) RA-UCB's default beta = 1 saturated every Q, silently."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "riskrl.cli", "run", "--algo", "ra-ucb", "--env",
+         "riskrl/ForexTrading-v0", "--episodes", "10", "--algo-kwargs", "n_samples=2",
+         "--quiet", "--no-save-agent", "--out", str(tmp_path / "fx")],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.startswith("warning: RAUCB: in the last half of the episodes, 100% of "
+                                  "the greedy decisions had every action's Q at its upper "
+                                  "clip bound"), proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and ".py:" not in proc.stderr

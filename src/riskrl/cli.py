@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import re
+import threading
 import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -69,10 +70,23 @@ def _user_errors() -> Iterator[None]:
             NotADirectoryError) as exc:
         typer.echo(f"Error: {exc}", err=True)
         raise typer.Exit(2) from None
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         typer.echo("Interrupted: finished cells are saved; re-run the same command to resume.",
                    err=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (kill, a batch scheduler's time limit), handled as Ctrl-C is."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
+def _plain_warning(message: Any, category: type, filename: str, lineno: int,
+                   line: str | None = None) -> str:
+    return f"warning: {message}\n"
 
 
 class RiskrlValueError(RiskrlError, ValueError):
@@ -249,7 +263,8 @@ def run(
                                     "agent (for riskrl evaluate).")] = True,
     workers: Annotated[int, Opt("--workers", help="Local worker processes.")] = 1,
     force: Annotated[bool, Opt("--force", help="Replace a different run in --out.")] = False,
-    quiet: Annotated[bool, Opt("--quiet", help="No progress bars.")] = False,
+    quiet: Annotated[bool, Opt("--quiet", help="No progress bars and no summary table "
+                               "(errors and warnings still print).")] = False,
 ) -> None:
     """Train one algorithm on one environment (or a small grid) and save the results."""
     with _user_errors():
@@ -283,7 +298,8 @@ def sweep(
     out: Annotated[Path | None, Opt("--out", help="Run directory (default "
                                     "runs/<config>).")] = None,
     force: Annotated[bool, Opt("--force", help="Replace a different run in --out.")] = False,
-    quiet: Annotated[bool, Opt("--quiet", help="No progress bar.")] = False,
+    quiet: Annotated[bool, Opt("--quiet", help="No progress bar and no summary table "
+                               "(errors and warnings still print).")] = False,
 ) -> None:
     """Run (or resume) every cell of a config's grid; results in OUT/results.parquet."""
     with _user_errors():
@@ -412,6 +428,14 @@ def demo(
 
 
 def main() -> None:
+    """The ``riskrl`` command: SIGTERM is handled as Ctrl-C (finished cells are merged and
+    kept), and warnings print as one plain line."""
+    import signal
+    import warnings
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    warnings.formatwarning = _plain_warning
     app()
 
 

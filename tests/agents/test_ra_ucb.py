@@ -727,3 +727,39 @@ def test_unusable_reward_bounds_are_refused(bounds):
         with pytest.raises(InvalidParameterError, match=r"reward_bounds to be finite .* "
                                                         r"r_min <= r_max"):
             make()
+
+
+def test_a_bonus_that_dwarfs_the_rewards_warns():
+    """On forex (returns of order 1e-3) the default beta = 1 kept every action's Q at its clip
+    bound: the risk level had no effect at all, without a word."""
+    import warnings
+
+    env = _ScaledRewards(horizon=3)
+    with pytest.warns(UserWarning, match=r"RAUCB: in the last half of the episodes, 100% of "
+                                         r"the greedy decisions had every action's Q at its "
+                                         r"upper clip bound .* \(beta = 1\.0\)"):
+        hist = RAUCB(env, n_samples=3, length_scale=0.3, seed=0).learn(12)
+    assert hist.extra["saturated"].shape == (12,)
+    np.testing.assert_array_equal(hist.extra["saturated"], 1.0)
+    # scaled to the rewards: no warning, and the decisions are the data's
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hist = RAUCB(env, n_samples=3, length_scale=0.3, beta=1e-4, seed=0).learn(12)
+    assert hist.extra["saturated"][6:].mean() < 0.5
+
+
+class _ScaledRewards(SyntheticMDP):
+    """SyntheticMDP with rewards (and bounds) times 1e-3, as forex's per-step P&L."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        lo, hi = self.reward_bounds
+        self.reward_bounds = (1e-3 * lo, 1e-3 * hi)
+
+    def sample_transitions(self, states, actions, m, rng, step=None):
+        ns, rw, tm = super().sample_transitions(states, actions, m, rng, step)
+        return ns, 1e-3 * rw, tm
+
+    def step(self, action):
+        obs, r, term, trunc, info = super().step(action)
+        return obs, 1e-3 * r, term, trunc, info

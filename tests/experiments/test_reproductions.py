@@ -204,8 +204,8 @@ def test_a_reproduction_refuses_a_folder_of_other_content(tmp_path):
     then crashed on it with KeyError: 'env'."""
     from riskrl._io import read_json
     from riskrl.errors import InvalidParameterError
-    from riskrl.experiments.reproductions import MARKER, prepare_reproduction_dir
     from riskrl.experiments.report import plot_run
+    from riskrl.experiments.reproductions import MARKER, prepare_reproduction_dir
 
     run = tmp_path / "run"
     run.mkdir()

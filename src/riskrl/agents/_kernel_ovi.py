@@ -65,6 +65,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from types import SimpleNamespace
@@ -719,8 +720,11 @@ class KernelOVI(BaseAgent):
             ``returns`` and ``wall_time`` per episode; ``regret`` when the env exposes a
             tabular ``model`` (exact nested regret of each episode's policy, from
             riskrl.planning); ``extra["length"]`` (steps per episode), ``extra["actions"]``
-            (T, H; -1 after the episode ended) and, for tabular models, ``extra["policy"]``
-            (T, H, S).
+            (T, H; -1 after the episode ended), ``extra["saturated"]`` (per episode, the
+            fraction of its decisions where every action's Q sat at the upper clip bound, so
+            that the tie-breaking chose; a run of 10 episodes or more whose last half
+            averages 0.5 or more warns: beta is too large for the rewards) and, for tabular
+            models, ``extra["policy"]`` (T, H, S).
         """
         self._validate_params()
         self._validate_n_episodes(n_episodes)
@@ -752,6 +756,7 @@ class KernelOVI(BaseAgent):
         T = int(n_episodes)
         returns, walls, lengths = np.zeros(T), np.zeros(T), np.zeros(T, dtype=np.intp)
         actions = np.full((T, H), -1, dtype=np.intp)
+        saturated = np.zeros(T)  # per episode: decisions with every action's Q at the top clip
         t0 = time.perf_counter()
         episode: list[tuple] = []
         for t in tqdm(range(T), disable=not progress, desc=type(self).__name__, leave=False):
@@ -765,6 +770,7 @@ class KernelOVI(BaseAgent):
             for h in range(H):
                 # (the env's own observation: no input checks in the training loop)
                 q = self._q_matrix(h, self._scale(np.asarray(obs)[None]))[:, 0]
+                saturated[t] += q.min() >= self.clip_[1, h]
                 a = int(self._greedy(q, prio[h]))
                 nobs, r, term, trunc, _ = env.step(a)
                 self._check_rewards(r, "step")
@@ -779,17 +785,39 @@ class KernelOVI(BaseAgent):
             if tracker is not None:
                 tracker.finish(episode[0][0])
             returns[t], lengths[t] = total, len(episode)
+            saturated[t] /= len(episode)
             walls[t] = time.perf_counter() - t0
             if callback is not None:
                 callback(self, t)
         self._ingest(episode)  # the final estimate uses every episode
         self._backward()
-        extra: dict[str, Any] = {"length": lengths, "actions": actions}
+        extra: dict[str, Any] = {"length": lengths, "actions": actions, "saturated": saturated}
+        self._warn_if_saturated(saturated)
         regret = None
         if tracker is not None:
             regret, extra["policy"] = tracker.result()
         self.history_ = History(returns=returns, wall_time=walls, regret=regret, extra=extra)
         return self.history_
+
+    def _warn_if_saturated(self, saturated: np.ndarray) -> None:
+        """Warn when, over the last half of a run of 10 episodes or more, most greedy decisions
+        had every action's Q at its upper clip bound: the bonus then dwarfs the rewards, the
+        actions tie and the tie-breaking picks them, whatever the data and the risk measure."""
+        if len(saturated) < 10:
+            return
+        late = float(saturated[len(saturated) // 2:].mean())
+        if late < 0.5:
+            return
+        hi = float(self.clip_[1, 0])
+        beta = getattr(self, "beta", None)
+        warnings.warn(
+            f"{type(self).__name__}: in the last half of the episodes, {late:.0%} of the greedy "
+            f"decisions had every action's Q at its upper clip bound (the return bound, "
+            f"{hi:.4g} at step 0): the exploration bonus beta * sigma / sqrt(lam) (beta = "
+            f"{beta!r}) dwarfs the rewards, so the actions tie and the tie-breaking, not the "
+            "data or the risk measure, chooses them. Scale beta to the rewards (e.g. a small "
+            "fraction of the return range), or train longer. history_.extra['saturated'] has "
+            "the fraction per episode.", UserWarning, stacklevel=3)
 
     def _validate_n_episodes(self, n_episodes: Any) -> None:
         from numbers import Integral

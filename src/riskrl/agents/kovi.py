@@ -42,7 +42,8 @@ class KOVI(KernelOVI):
         Box or Discrete observations, Discrete actions, ``horizon`` and ``reward_bounds``
         on ``env.unwrapped`` (no weak simulator needed).
     beta : float >= 0, default=1.0
-        Bonus width.
+        Bonus width; scale it with the return range, as RA-UCB's (``learn`` warns when the
+        bonus keeps every Q at its clip bound).
     lam : float > 0 or None, default=None
         Ridge; None means 1 + 1/T.
     kernel : {"rbf", "matern", "onehot"}, default="rbf"

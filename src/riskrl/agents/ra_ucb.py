@@ -102,7 +102,10 @@ class RAUCB(KernelOVI):
     beta : float >= 0, default=1.0
         Width of the bonus beta * sigma. The theory's value (B_T, growing with the kernel's
         information gain) is far too conservative in practice; 1.0 is the usual choice for
-        unit-scale returns, scale it with the return range (e.g. ~H r_max / 10).
+        unit-scale returns, scale it with the return range (e.g. ~H r_max / 10): a bonus
+        that dwarfs the rewards keeps every Q at its clip bound, so the tie-breaking picks
+        the actions whatever the risk measure (``learn`` warns; e.g. forex, whose per-step
+        rewards are of order 1e-3, needs beta ~ 1e-4).
     lam : float > 0 or None, default=None
         Ridge lam; None means 1 + 1/T with T = n_episodes (the paper's choice).
     kernel : {"rbf", "matern", "onehot"}, default="rbf"
