@@ -461,3 +461,30 @@ def test_warnings_print_as_one_plain_line(tmp_path):
                                   "the greedy decisions had every action's Q at its upper "
                                   "clip bound"), proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and ".py:" not in proc.stderr
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["evaluate", "{tmp}", "--episodes", "0"], "--episodes must be an int >= 1. Got 0."),
+    (["evaluate", "{tmp}", "--seed", "-1"], "--seed must be an int >= 0. Got -1."),
+    (["sweep", "{tmp}/c.toml", "--workers", "0"], "--workers must be an int >= 1. Got 0."),
+    (["sweep", "{tmp}/c.toml", "--max-retries", "-1"], "--max-retries must be an int >= 0"),
+    (["sweep", "{tmp}/c.toml", "--backend", "lcoal"],
+     "--backend must be one of local, ray. Got 'lcoal'. Did you mean 'local'?"),
+    (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--out", "{tmp}/r",
+      "--workers", "0"], "--workers must be an int >= 1. Got 0."),
+    (["run", "--algo", "ra-ucb", "--env", "riskrl/TabularMDP-v0", "--out", "{tmp}/r",
+      "--risk", "cvar_1.5"], "Did you mean 'cvar:1.5'?"),
+    (["run", "--algo", "ra-ucb", "--env", "riskrl/TabularMDP-v0", "--out", "{tmp}/r",
+      "--risk", "cvar"], r"must have the form 'cvar:ALPHA' (1 parameter). Got 0"),
+    (["run", "--algo", "ra-ucb", "--env", "riskrl/TabularMDP-v0", "--out", "{tmp}/r",
+      "--risk", "var:0.1", "--episodes", "1"],
+     "(on the command line: --algo-kwargs allow_noncoherent=true)"),
+])
+def test_messages_name_the_flags_the_user_typed(tmp_path, args, match):
+    """The messages named the functions behind the flags (evaluate_run's 'n_episodes',
+    run_sweep's 'workers'), said '1 to 1 parameters', and suggested 'cvar' for 'cvar_1.5'."""
+    (tmp_path / "c.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n')
+    result = invoke(*[a.replace("{tmp}", str(tmp_path)) for a in args])
+    assert result.exit_code == 2, result.output
+    assert match in result.output.replace("\n", " "), result.output
+    assert "Traceback" not in result.output

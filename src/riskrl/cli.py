@@ -93,6 +93,20 @@ class RiskrlValueError(RiskrlError, ValueError):
     """A malformed command-line value."""
 
 
+def _check_flag_int(flag: str, value: int | None, low: int) -> None:
+    """A command-line int below its range, named by its flag (not the function's name)."""
+    if value is not None and value < low:
+        raise RiskrlValueError(f"{flag} must be an int >= {low}. Got {value}.")
+
+
+def _check_backend(backend: str) -> None:
+    from riskrl.experiments.sweep import BACKENDS
+
+    if backend not in BACKENDS:
+        raise RiskrlValueError(f"--backend must be one of {', '.join(sorted(BACKENDS))}. Got "
+                               f"{backend!r}.{did_you_mean(backend, BACKENDS)}")
+
+
 #: How ``key=value`` values are read (the ``--env-kwargs`` etc. help text).
 KWARGS_RULE = ("JSON object, or key=value pairs separated by commas whose values are TOML "
                "(3, 0.5, true, \"s\", [1, 2], {k = 1}); true/false in any case are booleans, "
@@ -281,6 +295,7 @@ def run(
                "algo_kwargs": _parse_kwargs(algo_kwargs, "--algo-kwargs"),
                "teacher_kwargs": _parse_kwargs(teacher_kwargs, "--teacher-kwargs")}
         raw = {k: v for k, v in raw.items() if v is not None}
+        _check_flag_int("--workers", workers, 1)
         frame = run_sweep(raw, out, backend="local", workers=workers, force=force, quiet=quiet)
         if not quiet:
             _print_results(frame, out)
@@ -305,6 +320,9 @@ def sweep(
     with _user_errors():
         from riskrl.experiments.sweep import run_sweep
 
+        _check_backend(backend)
+        _check_flag_int("--workers", workers, 1)
+        _check_flag_int("--max-retries", max_retries, 0)
         out = out if out is not None else Path("runs") / config.stem
         frame = run_sweep(config, out, backend=backend, workers=workers, address=address,
                           max_retries=max_retries, force=force, quiet=quiet)
@@ -341,6 +359,8 @@ def evaluate(
         from riskrl.experiments.evaluation import format_table
         from riskrl.experiments.report import evaluate_run
 
+        _check_flag_int("--episodes", episodes, 1)
+        _check_flag_int("--seed", seed, 0)
         summary = evaluate_run(run_dir, n_episodes=episodes, seed=seed,
                                env_kwargs=_parse_kwargs(env_kwargs, "--env-kwargs"))
         # four significant digits: forex returns are of order 1e-3, navigation's of 1-10

@@ -482,8 +482,10 @@ def test_bad_learn_and_act_arguments():
     with pytest.raises(InvalidParameterError, match="'n_episodes'"):
         agent.learn(0)
     agent.learn(1)
-    with pytest.raises(InvalidParameterError, match="'step'.*\\[0, 2\\]"):
+    with pytest.raises(InvalidParameterError, match="'step' passed to RAUCB.act.*\\[0, 2\\]"):
         agent.act(np.zeros(2), 3)
+    with pytest.raises(InvalidParameterError, match="'step' passed to RAUCB.q_values"):
+        agent.q_values(np.zeros((1, 2)), 3)
     with pytest.raises(InvalidParameterError, match="shape \\(2,\\).*Got shape \\(7,\\)"):
         agent.act(np.zeros(7), 0)
     with pytest.raises(InvalidParameterError, match="finite"):
@@ -637,6 +639,9 @@ def test_a_risk_without_string_form_is_saved_by_repr_and_passed_back_to_load(tmp
     path = agent.save(tmp_path / "a")
     params = json.loads((path / "params.json").read_text())["params"]
     assert params["risk"] == {"not_saved_repr": repr(Distortion(g))}
+    # the missing env is said first (it asked for risk=..., then for the env)
+    with pytest.raises(InvalidParameterError, match=r"RAUCB.load needs the environment"):
+        RAUCB.load(path)
     with pytest.raises(InvalidParameterError, match=r"records risk=Distortion\(g=.*pass it back: "
                                                     r"RAUCB.load\(path, env, risk=...\)"):
         RAUCB.load(path, SyntheticMDP(horizon=3))

@@ -245,6 +245,11 @@ class BaseAgent:
             raise InvalidParameterError(
                 f"{path} holds a {meta['class']!r} agent, not a {cls.__name__!r}."
             )
+        first = next(iter(_init_parameter_names(cls)), None)
+        if env is None and first in cls._not_saved_params:  # (before anything else is said)
+            raise InvalidParameterError(
+                f"{cls.__name__}.load needs the {'model' if first == 'model' else 'environment'}"
+                f" the agent was trained on: {cls.__name__}.load(path, {first}).")
         recorded = {k: v[_NOT_SAVED] for k, v in meta["params"].items()
                     if isinstance(v, dict) and set(v) == {_NOT_SAVED}}
         parsed, unparsed = {}, {}
@@ -288,7 +293,6 @@ class BaseAgent:
                     f"{cls.__name__}.load: the {name!r} passed back, {value!r}, differs from "
                     f"the saved agent's {recorded[name]}.", UserWarning, stacklevel=2)
         params = {k: unsaved[k] if k in recorded else parsed[k] for k in meta["params"]}
-        first = next(iter(_init_parameter_names(cls)), None)
         if first in cls._not_saved_params:
             params[first] = env
         with unchecked_construction():  # the env is checked by the agent's own load code

@@ -652,7 +652,7 @@ class KernelOVI(BaseAgent):
         ndarray of shape (N, A)
         """
         self._check_fitted()
-        h = self._check_step(step)
+        h = self._check_step(step, f"{type(self).__name__}.q_values")
         return self._q_matrix(h, self._scale(self._check_observations(observations))).T
 
     def _check_observations(self, observations: Any, owner: str | None = None) -> np.ndarray:
@@ -695,8 +695,8 @@ class KernelOVI(BaseAgent):
 
             raise RiskrlError(f"This {type(self).__name__} is not trained: call learn() or load().")
 
-    def _check_step(self, step: Any) -> int:
-        return check_step(step, self.horizon_, f"{type(self).__name__}.act")
+    def _check_step(self, step: Any, owner: str | None = None) -> int:
+        return check_step(step, self.horizon_, owner or f"{type(self).__name__}.act")
 
     _greedy = staticmethod(greedy_with_priority)
 

@@ -247,7 +247,8 @@ class RAUCB(KernelOVI):
             raise InvalidParameterError(
                 f"The 'risk' parameter of RAUCB must be a coherent risk measure (RA-UCB's "
                 f"theory covers coherent measures only). Got {rho!r}, which is not coherent; "
-                "pass allow_noncoherent=True to use it anyway."
+                "pass allow_noncoherent=True to use it anyway (on the command line: "
+                "--algo-kwargs allow_noncoherent=true)."
             )
         require_weak_simulator(self.env, "RAUCB")
         self._check_env_declares()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import re
 
 from riskrl._validation import _init_parameter_names
 from riskrl.errors import (
@@ -112,9 +113,11 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
         required = sum(sig[p].default is inspect.Parameter.empty for p in params)
         form = ":".join([key, *(p.upper() for p in params)])
     if not required <= len(args) <= len(params):
+        count = (f"{required} to {len(params)} parameters" if required < len(params) else
+                 f"{required} parameter{'s' if required != 1 else ''}")
         raise InvalidParameterError(
-            f"The risk measure {spec!r} must have the form {form!r} "
-            f"({required} to {len(params)} parameters). Got {len(args)} instead."
+            f"The risk measure {spec!r} must have the form {form!r} ({count}). Got "
+            f"{len(args)} instead."
         )
     values = []
     for pname, text in zip(params, args):
@@ -128,10 +131,19 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
     return cls(*values)
 
 
+_GLUED = re.compile(r"([A-Za-z-]+?)[_=\s/,;]+([-+]?[\d.]+(?:e[-+]?\d+)?)", re.IGNORECASE)
+
+
 def _unknown(spec: str, name: str, extra: str = "", own_only: bool = False
              ) -> UnknownNameError:
     own = sorted(registered_measures())
     hint = did_you_mean(name.lower(), own if own_only else [*_table(), *_ALIASES, *own])
+    glued = _GLUED.fullmatch(name.strip())
+    head = _ALIASES.get(glued.group(1).lower(), glued.group(1).lower()) if glued else ""
+    if glued and not own_only and (len(_table()[head][1]) if head in _table()
+                                   else head in own):
+        # 'cvar_0.1', 'cvar=0.1': the parameter follows a ':'
+        hint = f" Did you mean '{head}:{glued.group(2)}'?"
     more = f" Also registered: {', '.join(own)}." if own else ""
     return UnknownNameError(
         f"Unknown risk measure {spec!r}.{extra}{hint} Valid forms are: {', '.join(RISK_FORMS)} "
