@@ -82,7 +82,7 @@ RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--algo-kwargs",
       "beta=1,beta=2", "--out", "{tmp}/r"], "--algo-kwargs: key 'beta' is given twice"),
     (["evaluate", "{tmp}/nowhere", "--seed", "-1"],
-     "'seed' parameter of evaluate_run must be an int in [0, inf). Got -1"),
+     "--seed must be an int >= 0. Got -1."),
     (["reproduce", "ra-pbrl-static", "--quick", "--seeds", "-1", "--out", "{tmp}/rp"],
      "'seeds' parameter of reproduce('ra-pbrl-static') must be a non-empty list"),
     (["reproduce", "ra-pbrl-static", "--quick", "--seeds", ",", "--out", "{tmp}/rp"],

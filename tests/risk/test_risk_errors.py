@@ -146,7 +146,7 @@ def test_int_beyond_float_range_names_the_parameter():
         ("cvr:0.1", UnknownNameError,
          r"Unknown risk measure 'cvr:0\.1'\. Did you mean 'cvar'\? Valid forms are: mean, cvar:ALPHA, var:ALPHA, worst, evar:ALPHA, wang:LAM"),
         ("entropy:1", UnknownNameError, r"Did you mean 'entropic'\?.*meanvar:LAM"),
-        ("cvar", InvalidParameterError, r"'cvar' must have the form 'cvar:ALPHA' \(1 to 1 parameters\)\. Got 0"),
+        ("cvar", InvalidParameterError, r"'cvar' must have the form 'cvar:ALPHA' \(1 parameter\)\. Got 0"),
         ("mean:1", InvalidParameterError, r"'mean:1' must have the form 'mean'"),
         ("semidev:0.5:2:3", InvalidParameterError, r"form 'semidev:KAPPA\[:ORDER\]'"),
         ("cvar:abc", InvalidParameterError, r"The 'alpha' of the risk measure 'cvar:abc' must be a number .* Got 'abc'"),
