@@ -374,7 +374,8 @@ def test_summary_says_n_a_where_there_is_no_regret(tmp_path):
     row = summary_row("kovi", "riskrl/RobotNavigation-v0", "2", "nav")
     assert row.split()[-2] == "n/a" and "nan" not in row
     row = summary_row("icvar-rm", "riskrl/TabularMDP-v0", "3", "tab")
-    assert float(row.split()[-2]) >= 0  # the cumulative regret, a number
+    # the cumulative regret, a number, then whether the model's optima differ (SPEC §6)
+    assert float(row.split()[-3]) >= 0 and row.split()[-2] in ("0/1", "1/1")
 
 
 def test_evaluate_out_of_sample_with_env_kwargs(tmp_path):

@@ -233,11 +233,27 @@ def _print_results(frame: Any, out: Path) -> None:
     table["cum_regret"] = [  # (no exact optimum outside tabular models: no regret)
         "n/a" if r != r else float(r)
         for r in regret.groupby(keys, sort=False).mean().to_numpy()]
+    differ = None
+    if "optima_differ" in frame.columns and frame["optima_differ"].notna().any():
+        # SPEC §6: on tabular models, the models where the mean- and CVaR-optimal differ
+        per_seed = frame.groupby([*keys, "seed"], sort=False)["optima_differ"].first()
+        grouped = per_seed.groupby(keys, sort=False)
+        table["optima_differ"] = [
+            "n/a" if n == 0 else f"{int(k)}/{n}"
+            for k, n in zip(grouped.sum(min_count=1).fillna(0).to_numpy(),
+                            grouped.count().to_numpy(), strict=True)]
+        model_keys = [k for k in keys if k != "algo"] + ["seed"]  # (one model per seed)
+        differ = frame.groupby(model_keys, sort=False)["optima_differ"].first().dropna()
     if "reward" in table.columns:  # last: teacher (r(xi) = <w*, phi>) or env
         table = table[[c for c in table.columns if c != "reward"] + ["reward"]]
     typer.echo(format_table(table, columns={"final_return": "return (last 10%)",
                                             "cum_regret": "cumulative regret",
+                                            "optima_differ": "optima differ",
                                             "reward": "reward of return"}))
+    if differ is not None:
+        typer.echo(f"optima differ: the models (seeds) whose mean-optimal policy is strictly "
+                   f"suboptimal for the CVaR objective: {int(differ.sum())} of {len(differ)}; "
+                   "only there can a risk-aware learner beat a risk-neutral one.")
     typer.echo(f"{len(frame)} rows -> {out / 'results.parquet'}")
 
 

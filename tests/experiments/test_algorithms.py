@@ -11,6 +11,7 @@ import importlib.util
 import inspect
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from riskrl.errors import InvalidParameterError, UnknownNameError
@@ -69,8 +70,8 @@ def test_tabular_cell_and_round_trip(algo, tmp_path):
     assert np.isfinite(frame["regret"]).all() and (frame["regret"] >= -1e-8).all()
     # the cell is deterministic given its seed (only wall_time differs)
     again = execute_cell(cell).frame
-    np.testing.assert_array_equal(frame.drop(columns="wall_time").to_numpy(),
-                                  again.drop(columns="wall_time").to_numpy())
+    pd.testing.assert_frame_equal(frame.drop(columns="wall_time"),
+                                  again.drop(columns="wall_time"), check_exact=True)
     # saved files round trip: the loaded agent acts like a freshly learned one
     for rel, data in result.agent_files.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)

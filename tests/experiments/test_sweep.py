@@ -490,3 +490,39 @@ def test_merge_removes_a_stale_evaluation_table(tmp_path):
     assert len(pd.read_parquet(out / "results.parquet")) == 0
     _rundir.merge(out, [])  # and nothing to remove is no error
     assert not (out / "evaluation.parquet").exists()
+
+
+def test_optima_differ_is_recorded_per_model(local_run):
+    """SPEC §6: every experiment on random models reports where the mean- and CVaR-optimal
+    policies differ. The column equals the planners' own answer for each cell's model, in
+    the reward the cell is measured in (the stand-in: the env's; RA-PbRL: the teacher's)."""
+    from riskrl.planning.nested import policies_differ
+    from riskrl.planning.trajectory import trajectory_policies_differ
+
+    out, frame = local_run
+    assert frame.groupby(["algo", "risk", "seed"])["optima_differ"].nunique().eq(1).all()
+    seen = set()
+    for cell in expand_grid(resolve_config(CONFIG)):
+        rows = frame[(frame.algo == cell["algo"]) & (frame.risk == cell["risk"])
+                     & (frame.seed == cell["seed"])]
+        env, agent, learn_kwargs = build_agent(cell)
+        model = env.unwrapped.model
+        alpha = float(cell["risk"].split(":")[1])
+        teacher = learn_kwargs.get("teacher")
+        objective = getattr(agent, "objective", "nested")
+        objective = objective if objective in ("static", "nested") else "nested"
+        want = (policies_differ(model, alpha, objective) if teacher is None else
+                trajectory_policies_differ(model, teacher.w_star, teacher.embedding, alpha,
+                                           objective))
+        assert rows["optima_differ"].iloc[0] == float(want), cell["cell_id"]
+        seen.add(want)
+    assert seen == {True, False}  # (the grid has both kinds)
+
+
+def test_optima_differ_is_nan_off_tabular_models_and_for_the_mean():
+    frame = run_cell({"algo": "kovi", "env": "riskrl/TabularMDP-v0", "risk": "mean",
+                      "seed": 0, "episodes": 2, "env_kwargs": TABULAR})
+    assert frame["optima_differ"].isna().all()
+    frame = run_cell({"algo": "ra-ucb", "env": "riskrl/RobotNavigation-v0", "risk": "cvar:0.1",
+                      "seed": 0, "episodes": 1, "algo_kwargs": {"n_samples": 2}})
+    assert frame["optima_differ"].isna().all()

@@ -26,8 +26,12 @@ __all__ = ["RESULT_COLUMNS", "EVAL_COLUMNS", "CellResult", "run_cell", "execute_
 #: ``reward`` says what ``return`` measures (``riskrl.experiments.algorithms.REWARD_SOURCES``):
 #: ``"teacher"``, the simulated teacher's r(xi) = <w*, phi(xi)> (the preference-based agents,
 #: whose regret is in that reward too), or ``"env"``, the sum of the env's rewards.
+#: ``optima_differ`` (1.0 / 0.0) says, on a tabular model with a CVaR_alpha risk (alpha < 1),
+#: whether the cell's mean-optimal policy is strictly suboptimal for its CVaR objective (the
+#: agent's static or nested one, in the reward it is measured in): a risk-aware learner can
+#: only beat a risk-neutral one where it is 1 (SPEC §6). NaN elsewhere.
 RESULT_COLUMNS = ("algo", "env", "risk", "seed", "episode", "return", "reward", "regret",
-                  "wall_time")
+                  "optima_differ", "wall_time")
 #: Columns of ``evaluation.parquet`` (and ``riskrl evaluate``'s ``evaluate.parquet``): the
 #: learned policy's ``return`` per evaluation episode, in the same reward as the training
 #: ``return`` of its cell (column ``reward``).
@@ -79,7 +83,41 @@ def _axes(cell: dict[str, Any], data: dict[str, Any], n: int) -> dict[str, Any]:
     return data
 
 
-def _training_frame(cell: dict[str, Any], history: Any, reward: str) -> Any:
+def optima_differ(env: Any, agent: Any, cell: dict[str, Any], teacher: Any = None) -> float:
+    """1.0 if the mean-optimal policy of the cell's tabular model is strictly suboptimal for
+    the cell's CVaR_alpha objective (alpha < 1), 0.0 if not, NaN where that does not apply
+    (no tabular model, another risk measure).
+
+    The objective is the agent's own: ``objective = "static"`` (RA-PbRL, PbOP) or nested
+    (RA-UCB, ICVaR-RM, ICVaR-RLHF); with a preference teacher, in its trajectory reward
+    <w*, phi(xi)> (:func:`riskrl.planning.trajectory.trajectory_policies_differ`), else in the
+    model's rewards (:func:`riskrl.planning.nested.policies_differ`, ``"value"`` criterion).
+    """
+    from riskrl.risk import CVaR, risk_measure
+
+    model = getattr(getattr(env, "unwrapped", env), "model", None)
+    if model is None or not hasattr(model, "P"):
+        return float("nan")
+    try:
+        rho = risk_measure(cell["risk"])
+    except ValueError:
+        return float("nan")
+    if type(rho) is not CVaR or rho.alpha >= 1.0:
+        return float("nan")
+    objective = getattr(agent, "objective", "nested")
+    objective = objective if objective in ("static", "nested") else "nested"
+    if teacher is not None:
+        from riskrl.planning.trajectory import trajectory_policies_differ
+
+        return float(trajectory_policies_differ(model, teacher.w_star, teacher.embedding,
+                                                rho.alpha, objective))
+    from riskrl.planning.nested import policies_differ
+
+    return float(policies_differ(model, rho.alpha, objective))
+
+
+def _training_frame(cell: dict[str, Any], history: Any, reward: str,
+                    differ: float = float("nan")) -> Any:
     import pandas as pd
 
     returns = np.asarray(history.returns, dtype=np.float64).ravel()
@@ -91,7 +129,7 @@ def _training_frame(cell: dict[str, Any], history: Any, reward: str) -> Any:
     data = _labels(cell, n)
     data.update({"episode": np.arange(n, dtype=np.int64), "return": returns,
                  "reward": np.full(n, reward, dtype=object), "regret": regret,
-                 "wall_time": wall})
+                 "optima_differ": np.full(n, differ), "wall_time": wall})
     return pd.DataFrame(_axes(cell, data, n))
 
 
@@ -153,7 +191,7 @@ def execute_cell(cell: dict[str, Any], progress: bool = False) -> CellResult:
         teacher = learn_kwargs.get("teacher")
         reward = "env" if teacher is None else "teacher"
         history = _learn(agent, cell, learn_kwargs, progress)
-        frame = _training_frame(cell, history, reward)
+        frame = _training_frame(cell, history, reward, optima_differ(env, agent, cell, teacher))
         eval_frame = None
         n_eval = int(cell.get("eval_episodes", 0))
         if n_eval > 0:
@@ -195,7 +233,7 @@ def run_cell(config: dict[str, Any], *, progress: bool = False,
     -------
     frame : pandas.DataFrame
         One row per training episode, columns ``algo, env, risk, seed, episode, return,
-        reward, regret, wall_time``; ``reward`` says what ``return`` measures (``"teacher"``:
+        reward, regret, optima_differ, wall_time`` (:data:`RESULT_COLUMNS`); ``reward`` says what ``return`` measures (``"teacher"``:
         the teacher's r(xi) = <w*, phi(xi)>, for the preference-based agents; ``"env"``: the
         env's return); ``regret`` is NaN where the optimum is unknown, ``wall_time`` is
         seconds since ``learn`` started (the only column that differs between reruns).

@@ -40,6 +40,7 @@ import numpy as np
 
 from riskrl._validation import (
     Interval,
+    StrOptions,
     check_random_state,
     check_state,
     check_step,
@@ -73,6 +74,7 @@ __all__ = [
     "nested_trajectory_value",
     "static_trajectory_value",
     "trajectory_policy_value",
+    "trajectory_policies_differ",
     "trajectory_return_distribution",
     "sample_trajectories",
     "uniform_policy_value",
@@ -422,14 +424,28 @@ def static_trajectory_value(model: TabularModel, w: Any, embedding: Any, policy:
 def trajectory_policy_value(model: TabularModel, w: Any, embedding: Any, policy: Any,
                             objective: str = "static", alpha: float = 0.1) -> float:
     """``static_trajectory_value`` or ``nested_trajectory_value`` (CVaR_alpha) by name."""
-    from riskrl._validation import StrOptions
-
     validate_parameter("objective", objective, [StrOptions({"static", "nested"})],
                        "trajectory_policy_value")
     if objective == "static":
         return static_trajectory_value(model, w, embedding, policy, alpha)
     return nested_trajectory_value(model, w, embedding, policy, _check_alpha(
         alpha, "trajectory_policy_value"))
+
+
+def trajectory_policies_differ(model: TabularModel, w: Any, embedding: Any, alpha: float,
+                               objective: str = "static", tol: float = 1e-9) -> bool:
+    """Whether the mean-optimal policy of the trajectory reward <w, phi(xi)> is strictly
+    CVaR_alpha-suboptimal (static or nested): the trajectory-reward form of
+    :func:`riskrl.planning.nested.policies_differ`'s ``"value"`` criterion (the mean-optimal
+    policy from :func:`nested_trajectory_plan` with alpha = 1; below the optimum by more than
+    ``tol * max(1, |optimum|)``)."""
+    validate_parameter("objective", objective, [StrOptions({"static", "nested"})],
+                       "trajectory_policies_differ")
+    mean_policy = nested_trajectory_plan(model, w, embedding, 1.0).policy
+    plan = (static_trajectory_plan if objective == "static" else nested_trajectory_plan)(
+        model, w, embedding, alpha)
+    v = trajectory_policy_value(model, w, embedding, mean_policy, objective, alpha)
+    return bool(plan.value - v > tol * max(1.0, abs(plan.value)))
 
 
 def relaxed_policy_bound(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, w: np.ndarray,

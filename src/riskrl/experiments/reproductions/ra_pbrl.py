@@ -132,18 +132,10 @@ def run_one(objective: str, alpha: float, algo: str, seed: int, n_episodes: int,
 
 def _differs(objective: str, alpha: float, seed: int, plant: bool, embedding: str) -> bool:
     """Whether the mean-optimal policy is strictly suboptimal for the CVaR objective."""
-    from riskrl.planning.trajectory import (
-        nested_trajectory_plan,
-        static_trajectory_plan,
-        trajectory_policy_value,
-    )
+    from riskrl.planning.trajectory import trajectory_policies_differ
 
     model, emb, w, _ = _setting(seed, plant, embedding)
-    mean_policy = nested_trajectory_plan(model, w, emb, 1.0).policy
-    plan = (static_trajectory_plan if objective == "static" else nested_trajectory_plan)(
-        model, w, emb, alpha)
-    v = trajectory_policy_value(model, w, emb, mean_policy, objective, alpha)
-    return bool(plan.value - v > 1e-9 * max(1.0, abs(plan.value)))
+    return trajectory_policies_differ(model, w, emb, alpha, objective)
 
 
 def _slope(curve: np.ndarray) -> float:
