@@ -405,8 +405,32 @@ def test_evaluate_out_of_sample_with_env_kwargs(tmp_path):
     np.testing.assert_allclose(frame["return"].to_numpy(), expected, rtol=0, atol=1e-15)
     train = invoke("evaluate", str(out), "--episodes", "6")
     assert train.exit_code == 0
-    assert pd.read_csv(out / "evaluate_summary.csv")["eval_env_kwargs"][0] == "{}"
-    assert not np.allclose(pd.read_parquet(out / "evaluate.parquet")["return"], expected)
+    # the test-split evaluation is kept beside the training env's (it was overwritten)
+    summary = pd.read_csv(out / "evaluate_summary.csv")
+    assert summary["eval_env_kwargs"].tolist() == ['{"split": "test"}', "{}"]
+    frame = pd.read_parquet(out / "evaluate.parquet")
+    test_rows = frame[frame["eval_env_kwargs"] == '{"split": "test"}']
+    np.testing.assert_allclose(test_rows["return"].to_numpy(), expected, rtol=0, atol=1e-15)
+    assert not np.allclose(frame[frame["eval_env_kwargs"] == "{}"]["return"], expected)
+    # the same evaluation again replaces its own rows only
+    assert invoke("evaluate", str(out), "--episodes", "4", "--env-kwargs",
+                  "split=test").exit_code == 0
+    summary = pd.read_csv(out / "evaluate_summary.csv")
+    assert summary["eval_env_kwargs"].tolist() == ["{}", '{"split": "test"}']
+    assert summary["n"].tolist() == [6, 4]
+    assert len(pd.read_parquet(out / "evaluate.parquet")) == 10
+    # the histograms name the env of each evaluation
+    import riskrl.experiments.plotting as plotting
+    from riskrl.experiments.report import plot_run
+
+    seen = {}
+    original = plotting.plot_return_histograms
+    try:
+        plotting.plot_return_histograms = lambda data, path, **kw: seen.update(data) or path
+        plot_run(out)
+    finally:
+        plotting.plot_return_histograms = original
+    assert sorted(seen) == ["ra-ucb cvar:0.1", "ra-ucb cvar:0.1 split=test"]
 
 
 def test_a_misspelled_env_kwarg_is_named_with_a_suggestion(tmp_path):

@@ -13,7 +13,8 @@
       cells/<id>.parquet     its training table               (written last: "finished")
       results.parquet        all finished cells, merged in grid order
       evaluation.parquet     all evaluation returns, merged in grid order (if any)
-      evaluate.parquet       riskrl evaluate's returns (+ evaluate_summary.csv); deleted
+      evaluate.parquet       riskrl evaluate's returns (+ evaluate_summary.csv), one block per
+                             --env-kwargs (the same ones replace their block); deleted
                              when --force replaces the config
 
 Every file is written atomically (temp file + rename), and a cell counts as finished only

@@ -36,7 +36,8 @@ regret is measured in; ``"env"`` for the others: the sum of the env's rewards. W
 Tabular models for ``riskrl/TabularMDP-v0`` come from ``env_kwargs``: ``model = "random"``
 (``random_mdp(S, A, H, rng, **rest)``, drawn from the cell seed so that every algorithm and
 alpha with the same seed faces the same model), ``"risky_shortcut"``,
-``"du_lower_bound_chain"``; without ``model`` the env's default instance is used.
+``"du_lower_bound_chain"``; without ``model`` the env's default instance is used
+(``risky_shortcut()``: 4 states, 2 actions, H = 3).
 
 Seed streams of a cell with seed ``s`` (independent children of ``SeedSequence(s)``):
 spawn key 0: the tabular model; 1: the teacher's noise; 2: a random ``w_star``; 3: the

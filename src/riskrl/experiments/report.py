@@ -152,7 +152,16 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
         last = frame.groupby(cell_columns(frame))["episode"].transform("max")
         ev = frame[frame["episode"] >= (last + 1) // 2]  # (0-based episodes)
         title = "training returns, second half"
-    ev = ev.assign(_label=run_labels(ev))
+    label = run_labels(ev)
+    if "eval_env_kwargs" in ev.columns:  # riskrl evaluate's: which env each evaluation used
+        kwargs = ev["eval_env_kwargs"].astype(str)
+        shown = kwargs.map(lambda k: "" if k == "{}" else " " + ",".join(
+            f"{a}={b}" for a, b in json.loads(k).items()))
+        if kwargs.nunique() > 1:
+            label = label + shown
+        elif kwargs.iloc[0] != "{}":
+            title += f", env{shown.iloc[0]}"
+    ev = ev.assign(_label=label)
     hist = {str(k): g["return"].to_numpy() for k, g in ev.groupby("_label", sort=False)}
     paths.append(plot_return_histograms(hist, out / "return_histograms.png",
                                         title=f"Return distribution on {env_name} ({title})"))
@@ -186,7 +195,9 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
     seed : int >= 0, default=0
         Root of the evaluation episodes' seeds.
     write : bool, default=True
-        Write ``evaluate.parquet`` (all returns) and ``evaluate_summary.csv``.
+        Write ``evaluate.parquet`` (all returns) and ``evaluate_summary.csv``; the rows of
+        earlier evaluations with other ``env_kwargs`` are kept (e.g. ``split=test`` beside
+        the training env's), those with the same are replaced.
     env_kwargs : dict or None, default=None
         Env arguments that replace the cells' own for the evaluation, e.g.
         ``{"split": "test"}`` for the out-of-sample split of riskrl/ForexTrading-v0 (an agent
@@ -253,11 +264,29 @@ def evaluate_run(run_dir: str | os.PathLike, n_episodes: int = 1000, seed: int =
                                     "eval_episode": np.arange(n_episodes), "return": returns,
                                     "reward": [reward] * n_episodes}))
     summary = pd.DataFrame(rows)
-    if write:
-        write_parquet(run_dir / "evaluate.parquet", pd.concat(frames, ignore_index=True))
+    if write:  # other env kwargs' evaluations are kept (e.g. split=test beside split=train)
+        tag = json.dumps(override, sort_keys=True, default=str)
+        returns_all = _keep_others(run_dir / "evaluate.parquet", tag,
+                                   pd.concat(frames, ignore_index=True))
+        write_parquet(run_dir / "evaluate.parquet", returns_all)
         atomic_write_bytes(run_dir / "evaluate_summary.csv",
-                           summary.to_csv(index=False).encode())
+                           _keep_others(run_dir / "evaluate_summary.csv", tag, summary)
+                           .to_csv(index=False).encode())
     return summary
+
+
+def _keep_others(path: Path, tag: str, new: Any) -> Any:
+    """``new`` after the rows of an earlier ``riskrl evaluate`` file whose
+    ``eval_env_kwargs`` differ from ``tag`` (a file from before that column: ``{}``)."""
+    import pandas as pd
+
+    if not path.is_file():
+        return new
+    old = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    if "eval_env_kwargs" not in old.columns:
+        old = old.assign(eval_env_kwargs="{}")
+    old = old[old["eval_env_kwargs"].astype(str) != tag]
+    return pd.concat([old, new], ignore_index=True) if len(old) else new
 
 
 def _saved_teacher(run_dir: Path, cell: dict[str, Any], agent: Any, model: Any) -> Any:
