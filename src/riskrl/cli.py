@@ -281,7 +281,7 @@ def run(
                                              "policy over this many episodes (default "
                                              "0).")] = None,
     env_kwargs: Annotated[str | None, Opt("--env-kwargs", help="Env arguments: " + KWARGS_RULE
-                                          + "; e.g. model=random,S=4,stationary=false"
+                                          + "; e.g. model=random,S=4 or '{\"S\": 4}'"
                                           ".")] = None,
     algo_kwargs: Annotated[str | None, Opt("--algo-kwargs", help="Agent arguments, as "
                                            "--env-kwargs (not seed, risk, alpha: use --seed, "

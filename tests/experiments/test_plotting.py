@@ -126,3 +126,31 @@ def test_plot_run_regret_curves_are_cumulative_per_seed(tmp_path, monkeypatch):
     np.testing.assert_array_equal(curve, [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]])
     (returns,) = seen["plot_learning_curves"].values()
     np.testing.assert_array_equal(returns, np.full((2, 3), 0.5))
+
+
+def test_plot_run_draws_one_regret_figure_per_risk(tmp_path, monkeypatch):
+    """Regrets against CVaR_0.1 and against the mean shared one axis."""
+    import pandas as pd
+
+    import riskrl.experiments.plotting as plotting
+    from riskrl.experiments.report import plot_run
+
+    frame = pd.DataFrame({"algo": ["a"] * 4 + ["kovi"] * 4, "env": "e",
+                          "risk": ["cvar:0.1"] * 4 + ["mean"] * 4,
+                          "seed": [0, 0, 1, 1] * 2, "episode": [0, 1] * 4, "return": 0.5,
+                          "reward": "env", "regret": [1.0] * 4 + [3.0] * 4, "wall_time": 0.0})
+    frame.to_parquet(tmp_path / "results.parquet")
+    seen = {}
+
+    def fake(data, path, **kwargs):
+        seen[path.name] = ({k: np.asarray(v) for k, v in data.items()}, kwargs["title"])
+        return path
+
+    monkeypatch.setattr(plotting, "plot_regret_curves", fake)
+    names = [p.name for p in plot_run(tmp_path)]
+    assert names[:2] == ["regret_curves_cvar_0.1.png", "regret_curves_mean.png"]
+    cvar, title = seen["regret_curves_cvar_0.1.png"]
+    assert title.endswith("(objective cvar:0.1)")
+    np.testing.assert_array_equal(cvar["a cvar:0.1"], [[1.0, 2.0], [1.0, 2.0]])
+    mean, _ = seen["regret_curves_mean.png"]
+    np.testing.assert_array_equal(mean["kovi mean"], [[3.0, 6.0], [3.0, 6.0]])

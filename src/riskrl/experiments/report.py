@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from numbers import Integral
 from pathlib import Path
 from typing import Any
@@ -98,7 +99,8 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
     """Write the PNG figures of a run directory and return their paths.
 
     - ``regret_curves.png``: cumulative regret per label, mean and 95% band over seeds
-      (only where the regret is known);
+      (only where the regret is known); with several risks, one figure per risk,
+      ``regret_curves_<risk>.png`` (each regret is against its own objective);
     - ``learning_curves.png``: training return per episode (moving average over
       ``max(1, n_episodes // 50)`` episodes), mean and 95% band over seeds;
     - ``return_histograms.png``: returns of the learned policies from ``evaluation.parquet``
@@ -135,9 +137,16 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
     if frame["regret"].notna().any():
         known = frame[frame.groupby(cell_columns(frame))["regret"].transform(
             lambda r: r.notna().any())]  # the cells with a known regret (all their episodes)
-        curves = {k: np.cumsum(v, axis=1) for k, v in _per_seed(known, "regret").items()}
-        paths.append(plot_regret_curves(curves, out / "regret_curves.png",
-                                        title=f"Cumulative regret on {env_name}"))
+        # one figure per risk: regrets against different objectives do not share an axis
+        risks = list(dict.fromkeys(known["risk"].astype(str)))
+        for risk in risks:
+            part = known[known["risk"].astype(str) == risk]
+            curves = {k: np.cumsum(v, axis=1) for k, v in _per_seed(part, "regret").items()}
+            name = ("regret_curves.png" if len(risks) == 1 else
+                    "regret_curves_" + re.sub(r"[^\w.-]+", "_", risk) + ".png")
+            paths.append(plot_regret_curves(
+                curves, out / name, title=f"Cumulative regret on {env_name}"
+                + (f" (objective {risk})" if len(risks) > 1 else "")))
     curves = _per_seed(frame, "return")
     n_ep = min(v.shape[1] for v in curves.values())
     paths.append(plot_learning_curves(curves, out / "learning_curves.png",
