@@ -320,6 +320,11 @@ def test_a_users_own_env_through_gymnasiums_module_form(tmp_path):
     evaluated = cli("evaluate", str(out), "--episodes", "5")
     assert evaluated.returncode == 0, evaluated.stderr
     assert pd.read_csv(out / "evaluate_summary.csv")["n"].tolist() == [5]
+    typo = cli("run", "--algo", "ra-ucb", "--env", "user_walk:UserWlak-v0", "--out",
+               str(tmp_path / "typo"))
+    assert typo.returncode == 2 and ("module 'user_walk' was imported but registers no "
+                                     "environment 'UserWlak-v0'. Did you mean 'UserWalk-v0'? "
+                                     "It registers: UserWalk-v0.") in typo.stderr, typo.stderr
     missing = cli("run", "--algo", "ra-ucb", "--env", "no_such_module:UserWalk-v0",
                   "--out", str(tmp_path / "other"))
     assert missing.returncode == 2 and "Traceback" not in missing.stderr

@@ -267,6 +267,24 @@ def _check_env(env_id: str, source: str) -> None:
     except ValueError as exc:
         raise ConfigError(f"{source}: key 'env': {exc}") from None
     if not registered:
+        import gymnasium
+
+        from riskrl.errors import did_you_mean
+        from riskrl.experiments.algorithms import _split_env_id
+
+        module, name = _split_env_id(env_id)
+        if module:  # the module imported, but registered no such id
+            def origin(entry: Any) -> str:  # the module of a 'mod:Class' string or a class
+                return (entry.partition(":")[0] if isinstance(entry, str)
+                        else str(getattr(entry, "__module__", "")))
+
+            own = sorted(k for k, spec in gymnasium.registry.items()
+                         if origin(spec.entry_point) == module
+                         or origin(spec.entry_point).startswith(module + "."))
+            raise ConfigError(
+                f"{source}: key 'env': module {module!r} was imported but registers no "
+                f"environment {name!r}.{did_you_mean(name, own)}"
+                + (f" It registers: {', '.join(own)}." if own else ""))
         exc = unknown_name("environment", env_id, riskrl.envs.ENV_IDS)
         raise ConfigError(f"{source}: key 'env': {exc} (or any registered Gymnasium id, or "
                           "'module:EnvName-v0' for an env that module registers)")
