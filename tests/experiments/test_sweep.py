@@ -203,8 +203,9 @@ def test_evaluate_round_trip(local_run):
         for key in ("mean", "std", "cvar_0.05", "cvar_0.1", "cvar_0.25", "min"):
             assert row[key] == pytest.approx(expected[key], abs=1e-12)
     paths = plot_run(out)
-    assert [p.name for p in paths] == ["regret_curves.png", "learning_curves.png",
-                                       "return_histograms.png"]
+    # one regret figure per risk of the grid (each against its own objective)
+    assert [p.name for p in paths] == ["regret_curves_cvar_0.1.png", "regret_curves_cvar_0.5.png",
+                                       "learning_curves.png", "return_histograms.png"]
     assert all(p.read_bytes()[:4] == b"\x89PNG" for p in paths)
 
 
