@@ -454,9 +454,12 @@ def test_unknown_teacher_kwargs_list_w_star_too(tmp_path):
     assert "Valid values are: link, mistake_prob, temperature, w_star." in result.output
 
 
-def test_sigterm_is_handled_as_ctrl_c(tmp_path):
-    """kill (a scheduler's time limit) ended a sweep with exit 143 and no merged table; now it
-    merges the finished cells and says how to resume, as Ctrl-C does."""
+@pytest.mark.parametrize("workers, group", [(1, False), (2, False), (2, True)])
+def test_sigterm_is_handled_as_ctrl_c(tmp_path, workers, group):
+    """kill (a scheduler's time limit) ended a sweep by the default handler (exit -15) with no
+    merged table; now it merges the finished cells and says how to resume, as Ctrl-C does,
+    whether the signal goes to the parent alone or to the whole group (workers too)."""
+    import os
     import signal
     import time
 
@@ -464,13 +467,19 @@ def test_sigterm_is_handled_as_ctrl_c(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "riskrl.cli", "run", "--algo", "kovi", "--env",
          "riskrl/TabularMDP-v0", "--env-kwargs", "model=random,S=3,A=2,H=3", "--episodes",
-         "300", "--n-seeds", "200", "--out", str(out), "--quiet", "--no-save-agent"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+         "300", "--n-seeds", "200", "--out", str(out), "--quiet", "--no-save-agent",
+         "--workers", str(workers)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(list((out / "cells").glob("*.parquet"))) < 2:
         time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
+    start = time.monotonic()
+    if group:
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:
+        proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
+    assert time.monotonic() - start < 20  # (running cells are dropped, not waited for)
     assert proc.returncode == 143, err
     assert "Interrupted: finished cells are saved" in err and "Traceback" not in err
     frame = pd.read_parquet(out / "results.parquet")

@@ -86,7 +86,9 @@ def _on_sigterm(signum: int, frame: Any) -> None:
 
 def _plain_warning(message: Any, category: type, filename: str, lineno: int,
                    line: str | None = None) -> str:
-    return f"warning: {message}\n"
+    """One line: ``warning: <message>`` (the category named unless a UserWarning)."""
+    kind = "" if category is UserWarning else f" ({category.__name__})"
+    return f"warning{kind}: {message}\n"
 
 
 class RiskrlValueError(RiskrlError, ValueError):
@@ -233,27 +235,30 @@ def _print_results(frame: Any, out: Path) -> None:
     table["cum_regret"] = [  # (no exact optimum outside tabular models: no regret)
         "n/a" if r != r else float(r)
         for r in regret.groupby(keys, sort=False).mean().to_numpy()]
-    differ = None
+    explain = False
     if "optima_differ" in frame.columns and frame["optima_differ"].notna().any():
-        # SPEC §6: on tabular models, the models where the mean- and CVaR-optimal differ
+        # SPEC §6: per row (its algorithm's own objective), the models (seeds) where the
+        # mean-optimal policy is strictly suboptimal for the CVaR objective
         per_seed = frame.groupby([*keys, "seed"], sort=False)["optima_differ"].first()
-        grouped = per_seed.groupby(keys, sort=False)
-        table["optima_differ"] = [
-            "n/a" if n == 0 else f"{int(k)}/{n}"
-            for k, n in zip(grouped.sum(min_count=1).fillna(0).to_numpy(),
-                            grouped.count().to_numpy(), strict=True)]
-        model_keys = [k for k in keys if k != "algo"] + ["seed"]  # (one model per seed)
-        differ = frame.groupby(model_keys, sort=False)["optima_differ"].first().dropna()
+        cells = []
+        for _, part in per_seed.groupby(keys, sort=False):
+            known = part.dropna()
+            unknown = len(part) - len(known)
+            text = "n/a" if not len(known) else f"{int(known.sum())}/{len(known)}"
+            cells.append(text + (f" ({unknown} unknown)" if len(known) and unknown else ""))
+        table["optima_differ"] = cells
+        explain = True
     if "reward" in table.columns:  # last: teacher (r(xi) = <w*, phi>) or env
         table = table[[c for c in table.columns if c != "reward"] + ["reward"]]
     typer.echo(format_table(table, columns={"final_return": "return (last 10%)",
                                             "cum_regret": "cumulative regret",
                                             "optima_differ": "optima differ",
                                             "reward": "reward of return"}))
-    if differ is not None:
-        typer.echo(f"optima differ: the models (seeds) whose mean-optimal policy is strictly "
-                   f"suboptimal for the CVaR objective: {int(differ.sum())} of {len(differ)}; "
-                   "only there can a risk-aware learner beat a risk-neutral one.")
+    if explain:
+        typer.echo("optima differ: of the models (seeds) of a row, those whose mean-optimal "
+                   "policy is strictly suboptimal for the row's CVaR objective; only there can "
+                   "a risk-aware learner beat a risk-neutral one (unknown: cells run by an "
+                   "older riskrl).")
     typer.echo(f"{len(frame)} rows -> {out / 'results.parquet'}")
 
 

@@ -242,3 +242,12 @@ def test_a_reproduction_refuses_a_folder_of_other_content(tmp_path):
     with pytest.raises(InvalidParameterError, match=r"not the table of a riskrl run .* no "
                                                     r"column 'env', 'risk'"):
         plot_run(other)
+    # a folder a reproduction wrote before the marker existed is still its own
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    for name in ("fig2_histograms.png", "results.parquet", "table.md", "table_50.csv",
+                 "config.json", "runs.parquet", "claims.md"):
+        (legacy / name).write_bytes(b"x")
+    assert prepare_reproduction_dir(legacy, "ra-ucb-navigation", quick=True, seeds=None,
+                                    arguments={"n_episodes": 3}) == legacy
+    assert read_json(legacy / MARKER)["arguments"] == {"n_episodes": 3}

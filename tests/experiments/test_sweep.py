@@ -510,8 +510,8 @@ def test_optima_differ_is_recorded_per_model(local_run):
         model = env.unwrapped.model
         alpha = float(cell["risk"].split(":")[1])
         teacher = learn_kwargs.get("teacher")
-        objective = getattr(agent, "objective", "nested")
-        objective = objective if objective in ("static", "nested") else "nested"
+        # the documented objectives: RA-PbRL's default static one, the stand-in's nested
+        objective = {STANDIN: "nested", "ra-pbrl": "static"}[cell["algo"]]
         want = (policies_differ(model, alpha, objective) if teacher is None else
                 trajectory_policies_differ(model, teacher.w_star, teacher.embedding, alpha,
                                            objective))

@@ -120,37 +120,95 @@ def test_string_form_errors_name_the_form_and_the_module(user_module):
         risk_measure("cvr:0.1")
 
 
-def test_registration_refuses_taken_and_malformed_names(user_module):
-    user_module("cvarmean_d")
-    risk_measure("riskrl_user_measure_cvarmean_d:cvarmean_d:0.5")
+def test_registration_names_and_collisions(user_module):
+    module = user_module("cvarmean_d")
+    first = type(risk_measure(f"{module}:cvarmean_d:0.5"))
 
-    def define(name):
+    def define(name, module="elsewhere"):
         return type("Other", (base_module.RiskMeasure,), {"_spec_name": name,
-                                                        "__module__": "elsewhere"})
+                                                        "__module__": module})
 
-    with pytest.raises(InvalidParameterError, match="already taken by "
-                                                    "riskrl_user_measure_cvarmean_d.CVaRMean"):
-        define("cvarmean_d")
     with pytest.raises(InvalidParameterError, match="one of riskrl's own measures"):
         define("cvar")
     with pytest.raises(InvalidParameterError, match="one of riskrl's own measures"):
         define("es")  # an alias
-    for bad in ("", "Mix", "a:b", "a b", 3):
-        with pytest.raises(TypeError, match="_spec_name must be a non-empty lower-case"):
+    for bad in ("", "Mix", "a:b", "a b"):
+        with pytest.raises(InvalidParameterError, match="_spec_name must be a non-empty "
+                                                        "lower-case"):
             define(bad)
-    # a subclass inherits the name without taking it over; a redefinition of the same class
-    # (a re-run notebook cell) replaces it
-    cls = registered_measures()["cvarmean_d"]
-    type("Sub", (cls,), {"__module__": "elsewhere"})
-    assert registered_measures()["cvarmean_d"] is cls
+    with pytest.raises(TypeError, match="_spec_name must be a str"):
+        define(3)
+    # a subclass inherits the name without taking it over
+    type("Sub", (first,), {"__module__": "elsewhere"})
+    assert registered_measures()["cvarmean_d"] is first
+    # a redefinition of the same class (a re-run notebook cell) replaces it silently; another
+    # class (e.g. the same module imported under a second name) replaces it with a warning
     again = type("CVaRMean", (base_module.RiskMeasure,), {
-        "_spec_name": "cvarmean_d", "__module__": cls.__module__, "__qualname__": "CVaRMean"})
+        "_spec_name": "cvarmean_d", "__module__": first.__module__, "__qualname__": "CVaRMean"})
     assert registered_measures()["cvarmean_d"] is again
+    with pytest.warns(UserWarning, match=f"'cvarmean_d' of {module}.CVaRMean now builds "
+                                         "pkg.riskrl_user_measure_cvarmean_d.Other"):
+        other = define("cvarmean_d", module=f"pkg.{module}")
+    assert registered_measures()["cvarmean_d"] is other
+
+
+def test_only_a_form_that_builds_the_measure_back_is_a_string_form(user_module):
+    """A subclass's inherited _spec_name rebuilt its parent (a saved agent reloaded as the
+    parent, silently); an int parameter came back as a float the constraint refuses (the
+    saved agent could not be loaded at all)."""
+    from numbers import Integral
+
+    from riskrl.errors import InvalidParameterTypeError
+
+    module = user_module("cvarmean_f")
+    parent = type(risk_measure(f"{module}:cvarmean_f:0.2"))
+    child = type("Child", (parent,), {"__module__": module})(0.2)
+    with pytest.raises(InvalidParameterTypeError, match="has no string form .* a subclass "
+                                                        "needs its own _spec_name"):
+        child.spec_string()
+    mine = type("MyCVaR", (CVaR,), {"__module__": module})(0.2)  # (a subclass of riskrl's)
+    with pytest.raises(InvalidParameterTypeError, match="has no string form"):
+        mine.spec_string()
+
+    class PowK(base_module.RiskMeasure):
+        _parameter_constraints = {"k": [Interval(Integral, 1, None)]}
+        _spec_name = "riskrl_test_powk"
+
+        def __init__(self, k=2):
+            self.k = k
+            self._validate()
+
+        def _value(self, v, w, owner):
+            return Expectation()(v, w)
+
+        def _envelope(self, v, w, owner):
+            return Expectation().envelope(v, w)
+
+    try:  # (learners then save its repr, and load takes it back by name)
+        with pytest.raises(InvalidParameterTypeError, match="string forms hold float"):
+            PowK(3).spec_string()
+    finally:
+        base_module._REGISTRY.pop("riskrl_test_powk", None)
+    assert CVaR(0.2).spec_string() == "cvar:0.2"  # riskrl's own are unchanged
+
+
+def test_a_word_before_a_number_is_not_imported():
+    """'random:0.5' imported the random module ('this:0.1' printed the Zen of Python)."""
+    before = set(sys.modules)
+    for text in ("random:0.5", "this:0.1", "csv:1"):
+        with pytest.raises(UnknownNameError, match="Unknown risk measure"):
+            risk_measure(text)
+    assert "this" not in set(sys.modules) - before
+    with pytest.raises(UnknownNameError, match=r"No module 'riskrl_no_such_module' to import "
+                                               r"for its measure 'mix' \(is it on PYTHONPATH"):
+        risk_measure("riskrl_no_such_module:mix:0.1")
 
 
 class _Mine(base_module.RiskMeasure):
-    """A measure of a test module's own (registered at import, by its _spec_name)."""
+    """A measure of a script's own (registered at import, by its _spec_name): a class of
+    ``__main__`` has the bare string form, which another process cannot import."""
 
+    __module__ = "__main__"
     _parameter_constraints = {"alpha": [Interval(Real, 0, 1, closed="right")]}
     _spec_name = "riskrl_test_mine"
 
@@ -202,7 +260,7 @@ def test_a_learner_saves_the_string_form_and_loads_it_back(user_module, tmp_path
     mine.save(tmp_path / "mine")
     base_module._REGISTRY.pop("riskrl_test_mine")
     try:
-        with pytest.raises(InvalidParameterError, match=r"records risk='(\w+:)?riskrl_test_mine:0\.2', "
+        with pytest.raises(InvalidParameterError, match=r"records risk='riskrl_test_mine:0\.2', "
                                                         "which does not parse here"):
             RAUCB.load(tmp_path / "mine", SyntheticMDP())
         with pytest.warns(UserWarning, match="differs from the saved agent's"):

@@ -28,7 +28,7 @@ import numpy as np
 
 from riskrl._io import read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
-from riskrl.errors import InvalidParameterError, InvalidParameterTypeError, UnknownNameError
+from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["BaseAgent", "History", "greedy_with_priority"]
 
@@ -258,7 +258,7 @@ class BaseAgent:
                 continue
             try:
                 parsed[k] = cls._param_from_json(k, v)
-            except UnknownNameError as exc:  # e.g. a measure of a script's own ('__main__')
+            except ValueError as exc:  # e.g. a measure of a script's own ('__main__')
                 unparsed[k] = (v, exc)
         for k, (v, exc) in unparsed.items():
             if k not in unsaved:

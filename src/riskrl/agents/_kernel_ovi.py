@@ -361,7 +361,8 @@ class KernelOVI(BaseAgent):
             raise InvalidParameterError(
                 f"{type(base).__name__}.sample_transitions broke the weak-simulator contract: "
                 "it must return a tuple (next_states, rewards, terminated). Got "
-                f"{type(out).__name__}{f' of length {len(out)}' if isinstance(out, tuple | list) else ''}.")
+                f"{type(out).__name__}"
+                f"{f' of length {len(out)}' if isinstance(out, tuple | list) else ''}.")
         ns, rw, tm = (np.asarray(x) for x in out)
         self._check_draws(ns, rw, tm, len(raw), m, "sample_transitions")
         if not self._can_terminate and tm.any():

@@ -96,7 +96,8 @@ def plot_return_histograms(
         ax.hist(v, bins=edges, density=True, histtype="step", lw=1.5, color=color,
                 label=f"{label} (n={v.size})")
         if mean_lines and v.size:
-            ax.axvline(v.mean(), color=color, ls="--", lw=1.5, label=f"{label}: mean = {v.mean():.3g}")
+            ax.axvline(v.mean(), color=color, ls="--", lw=1.5,
+                       label=f"{label}: mean = {v.mean():.3g}")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("density")
     ax.set_title(title)

@@ -147,6 +147,10 @@ def plot_run(run_dir: str | os.PathLike, out: str | os.PathLike | None = None) -
             paths.append(plot_regret_curves(
                 curves, out / name, title=f"Cumulative regret on {env_name}"
                 + (f" (objective {risk})" if len(risks) > 1 else "")))
+        written = {p.name for p in paths}
+        for stale in out.glob("regret_curves*.png"):  # of an earlier grid of other risks
+            if stale.name not in written:
+                stale.unlink()
     curves = _per_seed(frame, "return")
     n_ep = min(v.shape[1] for v in curves.values())
     paths.append(plot_learning_curves(curves, out / "learning_curves.png",

@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RESULT_COLUMNS", "EVAL_COLUMNS", "CellResult", "run_cell", "execute_cell"]
+__all__ = ["RESULT_COLUMNS", "EVAL_COLUMNS", "CellResult", "run_cell", "execute_cell",
+           "optima_differ"]
 
 #: Columns of ``results.parquet`` (extra grid axes such as ``episodes`` are appended).
 #: ``reward`` says what ``return`` measures (``riskrl.experiments.algorithms.REWARD_SOURCES``):
@@ -88,8 +89,9 @@ def optima_differ(env: Any, agent: Any, cell: dict[str, Any], teacher: Any = Non
     the cell's CVaR_alpha objective (alpha < 1), 0.0 if not, NaN where that does not apply
     (no tabular model, another risk measure).
 
-    The objective is the agent's own: ``objective = "static"`` (RA-PbRL, PbOP) or nested
-    (RA-UCB, ICVaR-RM, ICVaR-RLHF); with a preference teacher, in its trajectory reward
+    The objective is the agent's own ``objective`` where it has one ("static" or "nested";
+    RA-PbRL and ICVaR-RLHF default to static), else nested (RA-UCB, ICVaR-RM); with a
+    preference teacher, in its trajectory reward
     <w*, phi(xi)> (:func:`riskrl.planning.trajectory.trajectory_policies_differ`), else in the
     model's rewards (:func:`riskrl.planning.nested.policies_differ`, ``"value"`` criterion).
     """
@@ -233,9 +235,9 @@ def run_cell(config: dict[str, Any], *, progress: bool = False,
     -------
     frame : pandas.DataFrame
         One row per training episode, columns ``algo, env, risk, seed, episode, return,
-        reward, regret, optima_differ, wall_time`` (:data:`RESULT_COLUMNS`); ``reward`` says what ``return`` measures (``"teacher"``:
-        the teacher's r(xi) = <w*, phi(xi)>, for the preference-based agents; ``"env"``: the
-        env's return); ``regret`` is NaN where the optimum is unknown, ``wall_time`` is
+        reward, regret, optima_differ, wall_time`` (:data:`RESULT_COLUMNS`); ``reward`` says
+        what ``return`` measures (``"teacher"``: the teacher's r(xi) = <w*, phi(xi)>, for the
+        preference-based agents; ``"env"``: the env's return); ``regret`` is NaN where the optimum is unknown, ``wall_time`` is
         seconds since ``learn`` started (the only column that differs between reruns).
     """
     from riskrl.experiments.config import ConfigError, expand_grid, resolve_config

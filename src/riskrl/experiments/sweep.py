@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -55,8 +56,16 @@ def _watch_parent(parent: int) -> None:
             os._exit(1)
 
 
-def _worker_init(parent: int) -> None:
+def _worker_init(parent: int, formatwarning: Callable | None = None) -> None:
+    """A local worker: it ends when its parent does (watched), ignores SIGTERM (a scheduler
+    signals the whole group; the parent merges the finished cells and shuts the pool down)
+    and formats warnings as the parent does (the CLI: one plain line)."""
+    import signal
+
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if formatwarning is not None:
+        warnings.formatwarning = formatwarning
 
 
 def _run_local(todo: list[dict], workers: int, max_retries: int, start_method: str,
@@ -84,7 +93,8 @@ def _run_local(todo: list[dict], workers: int, max_retries: int, start_method: s
         breaks every pending future of its pool, whichever cell killed it)."""
         broken: list[dict] = []
         pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=context,
-                                   initializer=_worker_init, initargs=(os.getpid(),))
+                                   initializer=_worker_init,
+                                   initargs=(os.getpid(), warnings.formatwarning))
         try:
             futures = {pool.submit(execute_cell, cell): cell for cell in cells}
             for fut in as_completed(futures):
@@ -97,7 +107,9 @@ def _run_local(todo: list[dict], workers: int, max_retries: int, start_method: s
                     on_error(cell, exc)
                 else:
                     on_result(cell, result)
-        except BaseException:
+        except BaseException:  # Ctrl-C, SIGTERM: the running cells are dropped at once
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.kill()  # (workers ignore SIGTERM; their unfinished cells are redone)
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown(wait=True)

@@ -246,7 +246,8 @@ class RiskMeasure:
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         """A class that sets its own ``_spec_name`` is registered under it, so that
-        :func:`riskrl.risk.risk_measure` parses its string form (see :func:`registered_measures`)."""
+        :func:`riskrl.risk.risk_measure` parses its string form (see
+        :func:`registered_measures`)."""
         super().__init_subclass__(**kwargs)
         name = cls.__dict__.get("_spec_name")
         if name is not None:
@@ -297,6 +298,8 @@ class RiskMeasure:
         """
         owner = self._owner()
         v, w = as_batch(values, weights, axis, owner)
+        if type(self).__module__ not in _OWN:  # riskrl's own measures check as they sort
+            check_finite(v, owner)  # (the recipe promises a measure finite values)
         return _unwrap(_checked(self._value(v, w, owner), v.shape, owner, "_value"))
 
     def envelope(
@@ -324,6 +327,8 @@ class RiskMeasure:
                 f"Use a coherent measure such as CVaR(alpha) or EVaR(alpha)."
             )
         v, w = as_batch(values, weights, axis, owner)
+        if type(self).__module__ not in _OWN:
+            check_finite(v, owner)
         q = _checked(self._envelope(v, w, owner), v.shape, owner, "_envelope")
         return np.moveaxis(q, -1, axis)
 
@@ -350,9 +355,21 @@ class RiskMeasure:
             args.pop()
         head = [self._spec_name]
         module = type(self).__module__
-        if not (module == "riskrl" or module.startswith("riskrl.") or module == "__main__"):
+        if not (module == "riskrl" or module.startswith("riskrl.") or module in _SCRIPT):
             head.insert(0, module)  # 'module:name:...', importable in a fresh process
-        return ":".join([*head, *(repr(a) for a in args)])
+        text = ":".join([*head, *(repr(a) for a in args)])
+        from riskrl.risk._parse import risk_measure
+
+        try:  # only a form that rebuilds this very measure (not a subclass's parent, not an
+            back = risk_measure(text)  # int parameter turned float) is a string form
+        except ValueError:
+            back = None
+        if back is None or type(back) is not type(self) or back != self:
+            raise InvalidParameterTypeError(
+                f"{self!r} has no string form ({text!r} does not build it back: a subclass "
+                "needs its own _spec_name, and string forms hold float parameters); build it "
+                "in Python instead.")
+        return text
 
     def get_params(self) -> dict[str, Any]:
         """The constructor parameters, read from the signature."""
@@ -423,15 +440,27 @@ _REGISTRY: dict[str, type[RiskMeasure]] = {}
 
 
 
+_OWN = frozenset({"riskrl.risk._tail", "riskrl.risk._evar", "riskrl.risk._distortion",
+                  "riskrl.risk._moments"})
+"""The modules of riskrl's own measures, which check their values' finiteness themselves."""
+
+_SCRIPT = ("__main__", "__mp_main__")
+"""Module names of a script run as such (a spawned worker sees ``__mp_main__``): not
+importable by name, so their measures' string forms are the bare ``name:...``."""
+
+
 def _register(cls: type[RiskMeasure], name: Any) -> None:
     """Record a subclass under its ``_spec_name`` (riskrl's own measures are in the parser's
-    table). A redefinition of the same class (same module and name: a re-run notebook cell)
-    replaces it; another class may not take a name in use."""
+    table). A redefinition (a re-run notebook cell, or the same module imported under two
+    names) replaces the earlier class, with a warning when it is another class."""
     if cls.__module__.startswith("riskrl."):
         return
-    if not isinstance(name, str) or not name or any(c in name for c in ": \t\n") or (
-            name.strip().lower() != name):
+    if not isinstance(name, str):
         raise InvalidParameterTypeError(
+            f"{cls.__name__}._spec_name must be a str (the name of its string form "
+            f"'name:param:...'). Got {name!r}.")
+    if not name or any(c in name for c in ": \t\n") or name.strip().lower() != name:
+        raise InvalidParameterError(
             f"{cls.__name__}._spec_name must be a non-empty lower-case string without ':' or "
             f"spaces (the name of its string form 'name:param:...'). Got {name!r}.")
     from riskrl.risk._parse import builtin_names
@@ -443,9 +472,13 @@ def _register(cls: type[RiskMeasure], name: Any) -> None:
     old = _REGISTRY.get(name)
     if old is not None and (old.__module__, old.__qualname__) != (cls.__module__,
                                                                    cls.__qualname__):
-        raise InvalidParameterError(
-            f"{cls.__name__}._spec_name {name!r} is already taken by "
-            f"{old.__module__}.{old.__qualname__}; choose another.")
+        import warnings
+
+        warnings.warn(
+            f"The risk measure name {name!r} of {old.__module__}.{old.__qualname__} now "
+            f"builds {cls.__module__}.{cls.__qualname__} (the last class defined with that "
+            "_spec_name; give them different names if both are meant).", UserWarning,
+            stacklevel=3)
     _REGISTRY[name] = cls
 
 

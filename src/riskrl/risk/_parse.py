@@ -156,13 +156,19 @@ def _registered(spec: str, name: str, args: list[str]) -> tuple[type[RiskMeasure
     own = registered_measures()
     if name.lower() in own:
         return own[name.lower()], name.lower(), args
-    if not args or not name or not all(p.isidentifier() for p in name.split(".")):
+    # 'module:name:...' only where a measure's name follows ('cvr:0.1' is a misspelt
+    # measure, not a module to import)
+    if (not args or not name or not all(p.isidentifier() for p in name.split("."))
+            or not args[0].isidentifier()):
         raise _unknown(spec, name)
     try:
         importlib.import_module(name)
     except ModuleNotFoundError as exc:
-        if exc.name is not None and name.startswith(exc.name):
-            raise _unknown(spec, name) from None  # not a module: a misspelt measure
+        parts = name.split(".")
+        if exc.name in {".".join(parts[:i]) for i in range(1, len(parts) + 1)}:
+            raise _unknown(spec, name, f" No module {exc.name!r} to import for its measure "
+                                       f"{args[0]!r} (is it on PYTHONPATH?).",
+                           own_only=True) from None
         raise
     own = registered_measures()
     sub = args[0].lower()

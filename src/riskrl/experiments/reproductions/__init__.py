@@ -21,6 +21,7 @@ import functools
 import importlib
 import importlib.util
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -100,27 +101,41 @@ def check_reproduction_dir(out_dir: str | os.PathLike, name: str) -> Path:
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise InvalidParameterError(f"--out {str(out)!r} exists and is not a directory.")
+        raise InvalidParameterError(
+            f"The output folder {str(out)!r} (--out) exists and is not a directory.")
     if out.is_dir() and any(out.iterdir()):
         marker = out / MARKER
         previous = read_json(marker).get("reproduction") if marker.is_file() else None
+        if previous is None and _legacy_output(out):
+            return out  # written by a reproduction before the marker existed
         if previous != name:
             what = (f"the output of reproduction {previous!r}" if previous is not None else
                     "a run directory (config.toml)" if (out / "config.toml").exists() else
                     "other files (" + ", ".join(sorted(p.name for p in out.iterdir())[:5])
                     + ")")
             raise InvalidParameterError(
-                f"--out {str(out)!r} holds {what}; reproduction {name!r} would overwrite its "
-                "results.parquet and tables. Choose another --out, or empty that folder.")
+                f"The output folder {str(out)!r} holds {what}; reproduction {name!r} would "
+                "overwrite its results.parquet and tables. Choose another folder (--out), or "
+                "empty that one.")
     return out
 
 
+_LEGACY = re.compile(r".+\.png|results\.parquet|runs\.parquet|table.*\.(md|csv)|claims\.md"
+                     r"|config\.json")
+
+
+def _legacy_output(out: Path) -> bool:
+    """Whether ``out`` holds only what reproductions wrote before :data:`MARKER` existed."""
+    return all(p.is_file() and _LEGACY.fullmatch(p.name) for p in out.iterdir())
+
+
 def prepare_reproduction_dir(out_dir: str | os.PathLike, name: str, *, quick: bool,
-                             seeds: list[int] | None) -> Path:
+                             seeds: list[int] | None, arguments: dict | None = None) -> Path:
     """Create ``out_dir`` (or check it is empty or an earlier output of the same
     reproduction, which is then overwritten) and write :data:`MARKER` into it: the
-    reproduction, its arguments, riskrl's and the dependencies' versions, the git revision,
-    python and platform (as a run directory's ``meta.json``).
+    reproduction, its arguments (``quick``, ``seeds`` and the others given as ``arguments``:
+    a reproduction's budget and settings), riskrl's and the dependencies' versions, the git
+    revision, python and platform (as a run directory's ``meta.json``).
 
     Raises
     ------
@@ -142,6 +157,7 @@ def prepare_reproduction_dir(out_dir: str | os.PathLike, name: str, *, quick: bo
     write_json(out / MARKER, {
         "reproduction": name, "quick": bool(quick),
         "seeds": None if seeds is None else [int(s) for s in seeds],
+        "arguments": arguments or {},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "riskrl_version": riskrl.__version__, **_git_revision(),
         "python": sys.version.split()[0], "platform": platform.platform(),

@@ -136,7 +136,8 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
 
     cfg = copy.deepcopy(QUICK if quick else FULL)
     cfg["seeds"] = check_seeds(seeds, cfg["seeds"], "reproduce('halfcheetah')")
-    out = prepare_reproduction_dir(out_dir, "halfcheetah", quick=quick, seeds=cfg["seeds"])
+    out = prepare_reproduction_dir(out_dir, "halfcheetah", quick=quick, seeds=cfg["seeds"],
+                                   arguments=cfg)
     start, cpu_start = time.perf_counter(), time.process_time()
     episodes, curves = [], []
     for seed in cfg["seeds"]:

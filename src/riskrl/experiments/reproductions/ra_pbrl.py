@@ -199,7 +199,11 @@ def _reproduce(objective: str, out_dir: Any, quick: bool, seeds: Any, progress: 
     _check_arguments(owner, n_episodes, scale, plant_risky_action, workers)
     from riskrl.experiments.reproductions import prepare_reproduction_dir
 
-    out = prepare_reproduction_dir(out_dir, f"ra-pbrl-{objective}", quick=quick, seeds=seeds)
+    out = prepare_reproduction_dir(
+        out_dir, f"ra-pbrl-{objective}", quick=quick, seeds=seeds,
+        arguments={"alphas": list(alphas), "n_episodes": n_episodes, "scale": scale,
+                   "plant_risky_action": plant_risky_action, "embedding": embedding,
+                   "workers": workers})
     K = int(n_episodes) if n_episodes is not None else (150 if quick else 1000)
     jobs = [(objective, a, algo, s, K, scale, plant_risky_action, embedding)
             for a in alphas for s in seeds for algo in ALGORITHMS]

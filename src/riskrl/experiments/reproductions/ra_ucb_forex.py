@@ -207,7 +207,8 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     cfg = dataclasses.replace(cfg, seeds=tuple(seed_list))
     from riskrl.experiments.reproductions import prepare_reproduction_dir
 
-    out = prepare_reproduction_dir(out_dir, "ra-ucb-forex", quick=quick, seeds=seed_list)
+    out = prepare_reproduction_dir(out_dir, "ra-ucb-forex", quick=quick, seeds=seed_list,
+                                   arguments=dataclasses.asdict(cfg))
     test_env, train_env = _make_env(cfg, "test"), _make_env(cfg, "train")
     jobs = [("ra-ucb", r) for r in cfg.risks] + ([("kovi", "mean")] if cfg.kovi else [])
     fixed: dict[str, Callable[[Any, int], int]] = {

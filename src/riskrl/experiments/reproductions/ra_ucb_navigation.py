@@ -371,7 +371,7 @@ def reproduce(out_dir: Path, quick: bool = False, seeds: list[int] | None = None
     from riskrl.experiments.reproductions import prepare_reproduction_dir
 
     out = prepare_reproduction_dir(out_dir, "ra-ucb-navigation", quick=quick,
-                                   seeds=seed_list)
+                                   seeds=seed_list, arguments=dataclasses.asdict(cfg))
     env = _make_env(cfg)
     jobs = [("ra-ucb", r) for r in (*cfg.risks, *cfg.extra_risks)]
     if cfg.kovi:
