@@ -144,3 +144,23 @@ def test_an_env_with_a_trajectory_reward_is_refused():
     env = TabularMDPEnv(model, trajectory_reward=(visit_count_embedding(model), np.ones(6)))
     with pytest.raises(InvalidParameterError, match="trajectory reward"):
         ICVaRRM(env)
+
+
+def test_regret_is_re_derivable_from_the_recorded_start_states():
+    """With a random initial distribution the regret of episode k is measured from its own
+    start state, which the history now records (it could only be guessed)."""
+    from riskrl.planning import nested_policy_value
+
+    model = random_mdp(3, 2, 3, 5)
+    mu = np.array([0.5, 0.3, 0.2])
+    model = type(model)(model.P, model.R, initial_state=mu)
+    agent = ICVaRRM(model, alpha=0.2, seed=0)
+    hist = agent.learn(20)
+    starts = hist.extra["start_state"]
+    assert starts.shape == (20,) and len(set(starts.tolist())) > 1
+    rho = CVaR(0.2)
+    _, V_star, _ = nested_value_iteration(model, rho)
+    for k in range(20):
+        V_pi = nested_policy_value(model, rho, hist.extra["policy"][k])
+        assert hist.regret[k] == pytest.approx(V_star[0, starts[k]] - V_pi[0, starts[k]],
+                                               abs=1e-12)

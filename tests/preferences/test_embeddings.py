@@ -170,3 +170,144 @@ def test_visit_count_statistic_bound_keeps_distinct_counts_apart():
     assert len(direct) == comb(9, 5) == 126
     assert build_history_tree(emb).n_nodes(4) == 126
     assert small.stat_bound == 2 and emb.stat_bound == 5
+
+
+# --- an embedding of one's own (the recipe of TrajectoryEmbedding's docstring) -------------
+
+from dataclasses import dataclass as _dataclass  # noqa: E402
+
+from riskrl.preferences import TrajectoryEmbedding as _Base  # noqa: E402
+
+
+@_dataclass(frozen=True)
+class RiskyUse(_Base):
+    """phi = [#times action 1, 1{state 1 ever visited}, (#action 1)^2 / H] (non-additive)."""
+
+    n_states: int
+    n_actions: int
+    horizon: int
+    bound: int = 0  # 0: the honest stat_bound H + 1; else this one (too small: refused)
+    width: int = 3  # what features returns (dim is 3)
+
+    @property
+    def dim(self):
+        return 3
+
+    @property
+    def stat_dim(self):
+        return 2
+
+    @property
+    def stat_bound(self):
+        return self.bound or self.horizon + 1
+
+    def update(self, stats, step, states, actions):
+        out = stats.copy()
+        out[:, 0] += actions == 1
+        out[:, 1] = np.maximum(out[:, 1], states == 1)
+        return out
+
+    def features(self, stats):
+        c = stats[:, 0].astype(float)
+        return np.stack([c, stats[:, 1].astype(float), c * c / self.horizon], axis=1)[
+            :, :self.width]
+
+
+def _brute_static_cvar(model, w, emb, alpha):
+    """max over deterministic history-dependent policies of CVaR_alpha(<w, phi(xi)>), by
+    enumerating them on a tiny model (an independent re-derivation)."""
+    import itertools
+
+    from riskrl.risk import CVaR
+
+    S, A, H = model.n_states, model.n_actions, model.horizon
+    s0 = int(np.argmax(model.initial_distribution))
+    histories = [[]]  # the (s_0, a_0, ..., s_h) prefixes of each level
+    levels = []
+    for h in range(H):
+        prefixes = [p + [s] for p in histories for s in range(S)] if h else [[s0]]
+        levels.append(prefixes)
+        histories = [p + [a] for p in prefixes for a in range(A)]
+    keys = [tuple(p) for lvl in levels for p in lvl]
+
+    def walk(pol, prefix, p, h, atoms, probs):
+        if h == H:
+            s, a = np.array(prefix[0::2]), np.array(prefix[1::2])
+            atoms.append(float(w @ emb((s, a))))
+            probs.append(p)
+            return
+        a = pol[tuple(prefix)]
+        for s2 in range(S):
+            q = model.P[h, prefix[-1], a, s2]
+            if q > 0:
+                walk(pol, prefix + [a, s2], p * q, h + 1, atoms, probs)
+
+    best = -np.inf
+    for acts in itertools.product(range(A), repeat=len(keys)):
+        atoms, probs = [], []
+        walk(dict(zip(keys, acts, strict=True)), [s0], 1.0, 0, atoms, probs)
+        best = max(best, float(CVaR(alpha)(np.array(atoms), np.array(probs))))
+    return best
+
+
+def test_an_embedding_of_ones_own_plans_exactly_and_a_broken_promise_is_refused():
+    """stat_bound = 2 where the counts reach 3 merged distinct histories silently: 1.3 came
+    out where the optimum is 1.057. Now the planner refuses it; features of the wrong width
+    and unhashable embeddings got raw numpy / TypeError messages."""
+    from dataclasses import dataclass
+
+    from riskrl.envs.tabular import random_mdp
+    from riskrl.planning.trajectory import static_trajectory_plan
+
+    model = random_mdp(2, 2, 2, 4)  # (32 history-dependent policies to enumerate)
+    w = np.array([0.5, 1.0, -0.8])
+    emb = RiskyUse(2, 2, 2)
+    for alpha in (0.3, 0.5, 1.0):
+        plan = static_trajectory_plan(model, w, emb, alpha)
+        assert plan.value == pytest.approx(_brute_static_cvar(model, w, emb, alpha), abs=1e-12)
+    with pytest.raises(InvalidParameterError, match=r"RiskyUse.update\(stats, 1, ...\) returned "
+                                                    r"a statistic entry of 2; every entry must "
+                                                    r"be in \[0, stat_bound\) = \[0, 2\)"):
+        static_trajectory_plan(model, w, RiskyUse(2, 2, 2, bound=2), 0.5)
+    with pytest.raises(InvalidParameterError, match=r"RiskyUse.features must return .* shape "
+                                                    r"\(n, dim\) = \(\d+, 3\) .* Got shape"):
+        static_trajectory_plan(model, w, RiskyUse(2, 2, 2, width=2), 0.5)
+
+    @dataclass  # not frozen: unhashable
+    class Loose(_Base):
+        n_states: int
+        n_actions: int
+        horizon: int
+        dim, stat_dim, stat_bound = 3, 2, 3
+        update, features = RiskyUse.update, RiskyUse.features
+
+    with pytest.raises(TypeError, match="must be hashable .* frozen dataclass"):
+        static_trajectory_plan(model, w, Loose(2, 2, 2), 0.5)
+    with pytest.raises(TypeError, match=r"must be a trajectory embedding: an object with "
+                                        r"n_states, .* object lacks n_states"):
+        static_trajectory_plan(model, w, object(), 0.5)
+
+
+def test_an_agent_with_an_embedding_of_ones_own_saves_and_loads(tmp_path):
+    """save crashed on an embedding that is not a built-in dataclass, and load warned that an
+    identical embedding passed back 'differs'."""
+    import warnings
+
+    from riskrl.agents import RAPbRL
+    from riskrl.envs.tabular import random_mdp
+    from riskrl.preferences import BradleyTerryTeacher
+
+    model = random_mdp(2, 2, 3, 4)
+    emb = RiskyUse(2, 2, 3)
+    teacher = BradleyTerryTeacher(np.array([0.5, 1.0, -0.8]), emb, rng=0)
+    agent = RAPbRL(model, embedding=emb, seed=0)
+    agent.learn(3, teacher)
+    agent.save(tmp_path / "a")
+    with pytest.raises(InvalidParameterError, match=r"records embedding=RiskyUse\(.*pass it "
+                                                    r"back: RAPbRL.load\(path, model, "
+                                                    r"embedding=...\)"):
+        RAPbRL.load(tmp_path / "a", model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = RAPbRL.load(tmp_path / "a", model, embedding=RiskyUse(2, 2, 3))
+    np.testing.assert_array_equal(back.w_hat_, agent.w_hat_)

@@ -265,7 +265,8 @@ class BaseAgent:
                 raise InvalidParameterError(
                     f"{cls.__name__}.load: {str(path / 'params.json')!r} records {k}={v!r}, "
                     f"which does not parse here ({exc}). Define or import its class first, or "
-                    f"pass it back: {cls.__name__}.load(path, env, {k}=...).") from None
+                    f"pass it back: {cls.__name__}.load(path, {first or 'env'}, {k}=...)."
+                ) from None
             value = unsaved[k]
             spec = value.spec_string() if hasattr(value, "spec_string") else None
             if spec != v:
@@ -285,7 +286,7 @@ class BaseAgent:
                 f"{cls.__name__}.load: {str(path / 'params.json')!r} records "
                 + ", ".join(f"{k}={recorded[k]}" for k in missing)
                 + ", which has no plain-format form; pass it back: "
-                f"{cls.__name__}.load(path, env, "
+                f"{cls.__name__}.load(path, {first or 'env'}, "
                 + ", ".join(f"{k}=..." for k in missing) + ").")
         for name, value in unsaved.items():
             if name in recorded and repr(value) != recorded[name]:

@@ -41,7 +41,7 @@ from riskrl._validation import (
     check_step,
     validate_parameter,
 )
-from riskrl.agents._base import BaseAgent, History, check_learn_options
+from riskrl.agents._base import _NOT_SAVED, BaseAgent, History, check_learn_options
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["TransitionConfidence", "RewardConfidence", "PbRLBase", "check_preference"]
@@ -199,11 +199,9 @@ class PbRLBase(BaseAgent):
         owner = type(self).__name__
         model = as_tabular_model(self.model, owner)
         emb = visit_count_embedding(model) if self.embedding is None else self.embedding
-        for attr in ("dim", "stat_dim", "update", "features", "n_states"):
-            if not hasattr(emb, attr):
-                raise InvalidParameterTypeError(
-                    f"The 'embedding' parameter of {owner} must be a riskrl.preferences "
-                    f"embedding. Got {type(emb).__name__} instead.")
+        from riskrl.preferences._embeddings import check_embedding
+
+        check_embedding(emb, owner)
         check_model_dims(emb, model, "embedding", owner)
         return model, emb
 
@@ -304,7 +302,10 @@ class PbRLBase(BaseAgent):
             exact; ``cumulative_regret``; ``returns[k]`` the mean true trajectory reward of
             the two trajectories; ``extra``: ``states1, actions1, states2, actions2``
             (K, H + 1) / (K, H), ``preference`` (K,), ``regret1, regret2``, ``replanned``
-            (bool, K), ``n_kept`` (K,), and ``timings`` (seconds per part).
+            (bool, K), ``n_kept`` (K,), ``optimal_value`` (V*: under the nested objective
+            the CVaR_alpha over the initial distribution of V*_0, see
+            :mod:`riskrl.planning.trajectory`), ``timings`` (seconds per part) and, for
+            ICVaR-RLHF, ``regret_policy`` (its own policy's regret, counted twice).
         """
         from riskrl.planning.trajectory import sample_trajectories
         from riskrl.preferences import Trajectory
@@ -417,7 +418,11 @@ class PbRLBase(BaseAgent):
     # --- persistence ----------------------------------------------------------------------
     def _param_to_json(self, name: str, value: Any) -> Any:
         if name == "embedding" and value is not None:
-            return value.spec()
+            from riskrl.preferences._embeddings import SAVED_EMBEDDINGS
+
+            if type(value) in SAVED_EMBEDDINGS.values():
+                return value.spec()
+            return {_NOT_SAVED: repr(value)}  # one's own: code, passed back to load by name
         return super()._param_to_json(name, value)
 
     @classmethod

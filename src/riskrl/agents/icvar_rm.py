@@ -167,8 +167,9 @@ class ICVaRRM(BaseAgent):
         -------
         History
             ``returns``, ``wall_time``, ``regret`` (exact: nested CVaR_alpha value of the
-            optimal policy minus that of the episode's policy, from the episode's start state)
-            and ``extra["policy"]`` of shape (K, H, S).
+            optimal policy minus that of the episode's policy, from the episode's start state),
+            ``extra["policy"]`` of shape (K, H, S) and ``extra["start_state"]`` (K,): each
+            episode's start state, from which its regret is measured.
         """
         from tqdm.auto import tqdm
 
@@ -192,6 +193,7 @@ class ICVaRRM(BaseAgent):
         counts = self.counts_ = np.zeros((1 if self._pooled else H, S, A, S))  # live
         returns, walls, regret = np.zeros(K), np.zeros(K), np.zeros(K)
         policies = np.zeros((K, H, S), dtype=np.intp)
+        starts = np.zeros(K, dtype=np.intp)
         t0 = time.perf_counter()
         for k in tqdm(range(K), disable=not progress, desc="ICVaRRM", leave=False):
             Q = self._plan(counts, K)
@@ -203,6 +205,7 @@ class ICVaRRM(BaseAgent):
                 s, _ = env.reset(seed=env_seed if k == 0 else None)
                 s = int(s)
             s0, total = s, 0.0
+            starts[k] = s0
             for h in range(H):
                 a = int(pi[h, s])
                 if env is None:
@@ -220,7 +223,7 @@ class ICVaRRM(BaseAgent):
                 callback(self, k)
         self.q_ = self._plan(counts, K)
         self.history_ = History(returns=returns, wall_time=walls, regret=regret,
-                                extra={"policy": policies})
+                                extra={"policy": policies, "start_state": starts})
         return self.history_
 
     def act(self, observation: Any, step: int) -> int:

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from riskrl.errors import InvalidParameterError
+
 __all__ = ["HistoryTree", "build_history_tree", "PolicyDAG", "restrict_to_policy",
            "as_alpha", "risk_backup", "expected_cost", "cvar_of_atoms", "greedy_actions"]
 
@@ -106,23 +108,53 @@ def build_history_tree(embedding: Any) -> HistoryTree:
     S, A, H = int(embedding.n_states), int(embedding.n_actions), int(embedding.horizon)
     k, bound = int(embedding.stat_dim), int(embedding.stat_bound)
     encodable = k * np.log2(max(bound, 2)) < 62
-    level = np.asarray(embedding.initial_stat(), dtype=np.int64)[None, :]
+    level = _checked_stats(embedding.initial_stat(), (k,), bound, embedding,
+                           "initial_stat()")[None, :]
     stats, keys, child = [level], [_encode(level, bound) if encodable else None], []
     s_grid = np.repeat(np.arange(S), A)
     a_grid = np.tile(np.arange(A), S)
     for h in range(H):
         n = level.shape[0]
         rows = np.repeat(level, S * A, axis=0)
-        cand = embedding.update(rows, h, np.tile(s_grid, n), np.tile(a_grid, n))
-        level, key, inverse = _unique_rows(np.asarray(cand, dtype=np.int64), bound, encodable)
+        cand = _checked_stats(embedding.update(rows, h, np.tile(s_grid, n), np.tile(a_grid, n)),
+                              rows.shape, bound, embedding, f"update(stats, {h}, ...)")
+        level, key, inverse = _unique_rows(cand, bound, encodable)
         stats.append(level)
         keys.append(key)
         child.append(inverse.reshape(n, S, A).astype(np.intp))
     features = np.asarray(embedding.features(stats[-1]), dtype=np.float64)
+    want = (stats[-1].shape[0], int(embedding.dim))
+    if features.shape != want or not np.isfinite(features).all():
+        raise InvalidParameterError(
+            f"{type(embedding).__name__}.features must return a finite float array of shape "
+            f"(n, dim) = {want} for {want[0]} statistics (dim = {want[1]}). Got "
+            f"{'shape ' + str(features.shape) if features.shape != want else 'non-finite values'}.")
     for arr in (*stats, *child, features):
         arr.setflags(write=False)
     return HistoryTree(S, A, H, embedding, tuple(stats), tuple(keys) if encodable else None,
                        tuple(child), features)
+
+
+def _checked_stats(stats: Any, shape: tuple, bound: int, embedding: Any, call: str
+                   ) -> np.ndarray:
+    """An embedding's statistics as int64, refused when not ints in [0, stat_bound) of the
+    expected shape: the tree merges histories by a key that assumes that range, so a larger
+    entry would merge distinct histories (and give wrong values) silently."""
+    arr = np.asarray(stats)
+    name = type(embedding).__name__
+    if arr.shape != tuple(shape) or not (np.issubdtype(arr.dtype, np.integer) or (
+            np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr)))):
+        raise InvalidParameterError(
+            f"{name}.{call} must return int statistics of shape {tuple(shape)}. Got "
+            f"{arr.dtype} of shape {arr.shape}.")
+    arr = arr.astype(np.int64)
+    if arr.size and (arr.min() < 0 or arr.max() >= bound):
+        bad = int(arr.max()) if arr.max() >= bound else int(arr.min())
+        raise InvalidParameterError(
+            f"{name}.{call} returned a statistic entry of {bad}; "
+            f"every entry must be in [0, stat_bound) = [0, {bound}) (the history tree merges "
+            "histories by that range: raise stat_bound).")
+    return arr
 
 
 # -------------------------------------------------------------------------------- kernels

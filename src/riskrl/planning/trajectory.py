@@ -247,17 +247,17 @@ def check_model_dims(obj: Any, model: TabularModel, name: str, owner: str) -> No
 
 def _setup(model: Any, w: Any, embedding: Any, owner: str):
     model = as_tabular_model(model, owner)
-    for attr in ("dim", "stat_dim", "update", "features"):
-        if not hasattr(embedding, attr):
-            raise InvalidParameterTypeError(
-                f"The 'embedding' parameter of {owner} must be a riskrl.preferences embedding "
-                f"(with dim, stat_dim, update, features). Got {type(embedding).__name__}.")
+    from riskrl.preferences._embeddings import check_embedding
+
+    check_embedding(embedding, owner)
     check_model_dims(embedding, model, "embedding", owner)
     w = np.asarray(w, dtype=np.float64)
     if w.ndim != 1 or w.shape[0] != embedding.dim or not np.all(np.isfinite(w)):
+        got = (f"shape {w.shape!r}" if w.ndim != 1 or w.shape[0] != embedding.dim else
+               f"{int((~np.isfinite(w)).sum())} non-finite entries")
         raise InvalidParameterError(
             f"The 'w' parameter of {owner} must be a finite array of the embedding's dimension "
-            f"{embedding.dim}. Got shape {w.shape!r}.")
+            f"{embedding.dim}. Got {got}.")
     tree = build_history_tree(embedding)
     return model, w, tree
 

@@ -53,6 +53,9 @@ __all__ = [
     "capped_visit_embedding",
     "visited_indicator_embedding",
     "as_trajectory",
+    "check_embedding",
+    "EMBEDDING_PROTOCOL",
+    "SAVED_EMBEDDINGS",
 ]
 
 
@@ -99,10 +102,27 @@ def as_trajectory(trajectory: Any, owner: str = "embedding") -> Trajectory:
 
 
 class TrajectoryEmbedding:
-    """Base class of embeddings with a per-step sufficient statistic (see the module doc).
+    """Base class of trajectory embeddings phi(xi) with a per-step sufficient statistic.
 
-    Subclasses are frozen dataclasses with fields ``n_states``, ``n_actions``, ``horizon``
-    and define ``dim``, ``stat_dim``, ``stat_bound``, ``update`` and ``features``.
+    Writing your own (what the exact planners and the RA-PbRL learners need,
+    :func:`check_embedding`): a ``@dataclass(frozen=True)`` subclass (hashable: the planners
+    cache its history tree by it) with fields ``n_states``, ``n_actions``, ``horizon``, that
+    defines
+
+    - ``dim``: the length of phi(xi);
+    - ``stat_dim`` and ``stat_bound``: the statistic of a history so far is an int vector of
+      ``stat_dim`` entries, each in ``[0, stat_bound)`` (checked: the history tree merges
+      histories by a key built on that range);
+    - ``initial_stat()`` (default zeros) and ``update(stats (n, stat_dim), step, states (n,),
+      actions (n,)) -> (n, stat_dim)``: the statistic after one more step (return a new array);
+    - ``features(stats (n, stat_dim)) -> (n, dim)``: phi(xi) from the statistic after H steps
+      (default: the statistic itself, as floats).
+
+    Histories with the same (statistic, current state) are merged, so a statistic that
+    forgets more plans faster; phi must be a function of it. ``__call__(trajectory)`` and
+    ``batch(states, actions)`` then work as for the built-ins. An agent saves a built-in
+    embedding by its ``spec()``; yours is recorded by its repr and passed back to ``load``:
+    ``RAPbRL.load(path, model, embedding=MyEmbedding(...))``.
     """
 
     n_states: int
@@ -381,12 +401,40 @@ def visited_indicator_embedding(model: Any, over: str = "state_action") -> Cappe
     return CappedVisitEmbedding(S, A, H, cap=1, over=over, per_step=False)
 
 
+EMBEDDING_PROTOCOL = ("n_states", "n_actions", "horizon", "dim", "stat_dim", "stat_bound",
+                      "initial_stat", "update", "features")
+"""What planners and learners need of an embedding (see :class:`TrajectoryEmbedding`)."""
+
+
+def check_embedding(embedding: Any, owner: str, name: str = "embedding") -> Any:
+    """Refuse an object that is not a usable trajectory embedding, saying what is missing.
+
+    It needs every attribute of :data:`EMBEDDING_PROTOCOL` and must be hashable (the
+    planners cache its history tree by it): a frozen dataclass, as the built-ins are.
+    """
+    missing = [a for a in EMBEDDING_PROTOCOL if not hasattr(embedding, a)]
+    if missing:
+        raise InvalidParameterTypeError(
+            f"The {name!r} parameter of {owner} must be a trajectory embedding: an object with "
+            f"{', '.join(EMBEDDING_PROTOCOL)} (e.g. riskrl.preferences.visit_count_embedding, "
+            f"or a frozen dataclass subclassing TrajectoryEmbedding: "
+            f"help(riskrl.preferences.TrajectoryEmbedding)). {type(embedding).__name__} lacks "
+            f"{', '.join(missing)}.")
+    try:
+        hash(embedding)
+    except TypeError:
+        raise InvalidParameterTypeError(
+            f"The {name!r} parameter of {owner} must be hashable (the planners cache its "
+            f"history tree by it): make {type(embedding).__name__} a frozen dataclass "
+            "(@dataclass(frozen=True)), as the built-in embeddings are.") from None
+    return embedding
+
+
 def embedding_from_spec(spec: Mapping[str, Any]) -> TrajectoryEmbedding:
     """Rebuild an embedding from :meth:`TrajectoryEmbedding.spec` (used by agents' ``load``)."""
     spec = dict(spec)
     kind = spec.pop("kind", None)
-    classes = {"VisitCountEmbedding": VisitCountEmbedding,
-               "CappedVisitEmbedding": CappedVisitEmbedding}
+    classes = SAVED_EMBEDDINGS
     if kind not in classes:
         from riskrl.errors import unknown_name
 
@@ -398,3 +446,9 @@ def embedding_from_spec(spec: Mapping[str, Any]) -> TrajectoryEmbedding:
             f"The embedding spec of kind {kind!r} has unknown keys {sorted(unknown)!r}; valid "
             f"keys are {sorted(cls.__dataclass_fields__)!r}.")
     return cls(**spec)
+
+
+SAVED_EMBEDDINGS: dict[str, type] = {"VisitCountEmbedding": VisitCountEmbedding,
+                                     "CappedVisitEmbedding": CappedVisitEmbedding}
+"""The embedding classes whose ``spec()`` a saved agent's params.json holds (an embedding of
+one's own is recorded by its repr and passed back to ``load`` by name)."""

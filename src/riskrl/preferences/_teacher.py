@@ -109,8 +109,10 @@ class BradleyTerryTeacher:
                 f"{type(w_star).__name__} instead.") from None
         if w.ndim != 1 or not np.all(np.isfinite(w)):
             raise InvalidParameterError(
-                f"The 'w_star' parameter of {owner} must be a finite 1-D array. Got shape "
-                f"{w.shape!r}.")
+                f"The 'w_star' parameter of {owner} must be a finite 1-D array. Got "
+                + (f"shape {w.shape!r}." if w.ndim != 1 else
+                   f"{int((~np.isfinite(w)).sum())} non-finite entries (e.g. "
+                   f"{float(w[~np.isfinite(w)][0])!r})."))
         if w.shape[0] != int(embedding.dim):
             raise InvalidParameterError(
                 f"The 'w_star' parameter of {owner} must have the embedding's dimension "
