@@ -184,11 +184,23 @@ def test_only_a_form_that_builds_the_measure_back_is_a_string_form(user_module):
         def _envelope(self, v, w, owner):
             return Expectation().envelope(v, w)
 
-    try:  # (learners then save its repr, and load takes it back by name)
+    class IntOnly(PowK):  # an int parameter the constraints do not declare
+        _parameter_constraints = {"k": ["no_validation"]}
+        _spec_name = "riskrl_test_intonly"
+
+    try:  # declared ints round trip as ints; undeclared ones have no string form (learners
+        # then save the repr, and load takes the measure back by name)
+        assert PowK(3).spec_string().endswith(":riskrl_test_powk:3")  # (module:name:k)
+        back = risk_measure(PowK(3).spec_string())
+        assert type(back.k) is int and back == PowK(3)
         with pytest.raises(InvalidParameterTypeError, match="string forms hold float"):
-            PowK(3).spec_string()
+            IntOnly(3).spec_string()
     finally:
         base_module._REGISTRY.pop("riskrl_test_powk", None)
+        base_module._REGISTRY.pop("riskrl_test_intonly", None)
+    with pytest.raises(InvalidParameterError, match=r"'alpha' of the risk measure 'cvar:0_1' "
+                                                    r"must be a number"):
+        risk_measure("cvar:0_1")  # (float() reads it as 1.0)
     assert CVaR(0.2).spec_string() == "cvar:0.2"  # riskrl's own are unchanged
 
 
@@ -308,3 +320,30 @@ def test_a_measure_with_a_missing_or_wrong_part_is_named():
         _Half("nan")(v)
     np.testing.assert_array_equal(_Half()(v), [2.0, 7.0, 12.0])
     assert _Half()(np.arange(5.0)) == 2.0  # one distribution: a scalar
+
+
+def test_misspelt_axioms_are_refused_and_a_missing_declaration_is_hinted():
+    """_axioms = {"monotonic", ...} passed check_risk_measure without ever testing
+    monotonicity; a non-coherent measure without _axioms failed 'super-additivity' with no
+    hint that it claims every axiom by default."""
+    with pytest.raises(InvalidParameterError, match=r"_axioms holds \['monotonic'\], which "
+                                                    r"check_risk_measure does not know"):
+        type("Typo", (RiskMeasure,), {"_axioms": frozenset({"monotonic", "translation"}),
+                                      "__module__": "elsewhere"})
+
+    class Quantile(RiskMeasure):  # the lower median: not super-additive
+        is_coherent = False
+
+        def __init__(self):
+            self._validate()
+
+        def _value(self, v, w, owner):
+            from riskrl.risk import VaR
+
+            return VaR(0.5)(v, w)
+
+    with pytest.raises(AssertionError, match=r"failed super-additivity: .* unless its class "
+                                             r"sets _axioms"):
+        check_risk_measure(Quantile(), np.random.default_rng(0))
+    Quantile._axioms = frozenset({"monotone", "translation", "homogeneous"})
+    check_risk_measure(Quantile(), np.random.default_rng(0))

@@ -227,3 +227,30 @@ def test_spec_strings_and_reprs():
     assert CVaR(0.1).get_params() == {"alpha": 0.1}
     third = 1 / 3
     assert risk_measure(CVaR(third).spec_string()).alpha == third  # exact round trip
+
+
+def test_cvar_of_a_subnormal_tail_is_the_lowest_atom():
+    """alpha * |v| subnormal: CVaR(5e-324) gave -1.0 for a minimum of -1.37 (and values below
+    the minimum at 1e-320); a tail within the lowest atom is that atom, exactly."""
+    from riskrl.risk import CVaR
+
+    v, w = np.array([-1.37, 0.5, 2.0]), np.array([0.2, 0.3, 0.5])
+    for alpha in (5e-324, 1e-320, 1e-310, 1e-300, 1e-17):
+        assert CVaR(alpha)(v, w) == -1.37
+        assert CVaR(alpha)(v) == -1.37
+        assert float(CVaR(alpha).envelope(v, w) @ v) == -1.37
+    tiny = np.array([-3.649087780262811e-300, 1e-300])
+    assert CVaR(1e-17)(tiny) == tiny[0]
+    assert CVaR(0.3)(v) == pytest.approx(-1.37, abs=0)  # (0.9 atoms: still the lowest)
+    assert CVaR(0.5)(v) == pytest.approx((-1.37 + 0.5 * 0.5) / 1.5, rel=1e-15)
+
+
+def test_no_stray_warning_near_the_float64_range():
+    import warnings
+
+    from riskrl.risk import Expectation, MeanSemideviation
+
+    x = np.random.default_rng(0).normal(size=1000) * 2e307
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isfinite(Expectation()(x)) and np.isfinite(MeanSemideviation(0.5)(x))

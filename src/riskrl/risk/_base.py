@@ -8,12 +8,13 @@ equally weighted samples). Every measure maps it to an array of shape (...) (SPE
 from __future__ import annotations
 
 import inspect
+from numbers import Integral, Real
 from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from riskrl._validation import _init_parameter_names, get_params, validate_params
+from riskrl._validation import Interval, _init_parameter_names, get_params, validate_params
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
 __all__ = ["RiskMeasure", "WEIGHT_TOL"]
@@ -72,7 +73,7 @@ def mean_atoms(x: NDArray, w: NDArray | None) -> NDArray:
     finite atoms would overflow."""
     if w is not None:
         return np.einsum("...i,...i->...", x, w)
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):  # (inf - inf in the pairwise sum)
         m = x.mean(axis=-1)
         if not np.isfinite(m).all():  # a sum beyond float64's range (finite atoms near 1e308)
             m = np.where(np.isfinite(m), m, (x / x.shape[-1]).sum(axis=-1))
@@ -203,8 +204,9 @@ class RiskMeasure:
     - for a coherent measure, ``_envelope(v, w, owner)``: weights q >= 0 summing to 1 with
       ``(q * v).sum(-1) == _value(v, w, owner)``, the minimiser of its dual representation;
     - ``is_coherent = False`` for a non-coherent one, and ``_axioms`` (a frozenset among
-      ``"monotone"``, ``"translation"``, ``"homogeneous"``, ``"concave"``, ``"averse"``) when
-      it satisfies only some; ``_spec_name`` (e.g. ``"mix"``, lower case, not one of
+      ``"monotone"``, ``"translation"``, ``"homogeneous"``, ``"superadditive"``,
+      ``"concave"``, ``"averse"``; checked when the class is defined) when it satisfies only
+      some (without it a measure claims them all); ``_spec_name`` (e.g. ``"mix"``, lower case, not one of
       riskrl's names) registers it for :func:`riskrl.risk.risk_measure` and gives it a
       string form made of its float parameters, ``"mix:0.1:0.5"``, or
       ``"mymodule:mix:0.1:0.5"`` when the class lives in an importable module (a fresh
@@ -249,6 +251,15 @@ class RiskMeasure:
         :func:`riskrl.risk.risk_measure` parses its string form (see
         :func:`registered_measures`)."""
         super().__init_subclass__(**kwargs)
+        axioms = cls.__dict__.get("_axioms")
+        if axioms is not None:
+            unknown = sorted(set(axioms) - COHERENT_AXIOMS) if isinstance(
+                axioms, (set, frozenset, tuple, list)) else [axioms]
+            if unknown:
+                raise InvalidParameterError(
+                    f"{cls.__name__}._axioms holds {unknown!r}, which check_risk_measure "
+                    f"does not know (a misspelt axiom would go unchecked); the axioms are "
+                    f"{', '.join(sorted(COHERENT_AXIOMS))}.")
         name = cls.__dict__.get("_spec_name")
         if name is not None:
             _register(cls, name)
@@ -357,12 +368,21 @@ class RiskMeasure:
         module = type(self).__module__
         if not (module == "riskrl" or module.startswith("riskrl.") or module in _SCRIPT):
             head.insert(0, module)  # 'module:name:...', importable in a fresh process
-        text = ":".join([*head, *(repr(a) for a in args)])
-        from riskrl.risk._parse import risk_measure
+        from riskrl.risk._parse import integer_parameter, risk_measure
+
+        names = _init_parameter_names(type(self))
+        text = ":".join([*head, *(repr(int(a)) if integer_parameter(type(self), n)
+                                  and a.is_integer() else repr(a)
+                                  for n, a in zip(names, args))])
 
         try:  # only a form that rebuilds this very measure (not a subclass's parent, not an
             back = risk_measure(text)  # int parameter turned float) is a string form
         except ValueError:
+            back = None
+        if back is not None and not all(  # an int of a parameter not constrained to ints
+                isinstance(getattr(back, n), Integral) or not isinstance(getattr(self, n), Integral)
+                or isinstance(getattr(self, n), bool) or _allows_real(type(self), n)
+                for n in _init_parameter_names(type(self))):
             back = None
         if back is None or type(back) is not type(self) or back != self:
             raise InvalidParameterTypeError(
@@ -438,6 +458,13 @@ def float_param(x: Any) -> Any:
 _REGISTRY: dict[str, type[RiskMeasure]] = {}
 """Measures of other packages and users, by ``_spec_name`` (lower case): see ``_register``."""
 
+
+
+def _allows_real(cls: type, name: str) -> bool:
+    """Whether ``cls``'s constraint on ``name`` takes real numbers (an int given for it may
+    come back a float)."""
+    rules = getattr(cls, "_parameter_constraints", {}).get(name, [])
+    return any(isinstance(r, Interval) and r.type is Real for r in rules)
 
 
 _OWN = frozenset({"riskrl.risk._tail", "riskrl.risk._evar", "riskrl.risk._distortion",

@@ -27,8 +27,17 @@ __all__ = ["check_risk_measure", "RISK_MEASURE_CHECKS"]
 _RTOL = 1e-9
 
 
+_AXIOM_CHECKS = frozenset({"concavity", "monotonicity", "positive homogeneity", "risk aversion",
+                           "super-additivity", "translation invariance"})
+
+
 def _fail(rho: RiskMeasure, check: str, msg: str) -> AssertionError:
-    return AssertionError(f"{rho!r} failed {check}: {msg}")
+    declared = any("_axioms" in vars(c) for c in type(rho).__mro__ if c is not RiskMeasure)
+    hint = ""
+    if check in _AXIOM_CHECKS and not declared:  # (a user's measure, typically)
+        hint = (" (a measure claims every coherence axiom unless its class sets _axioms to "
+                "those it satisfies)")
+    return AssertionError(f"{rho!r} failed {check}: {msg}{hint}")
 
 
 def _close(a: NDArray, b: NDArray, scale: float) -> bool:

@@ -169,8 +169,10 @@ class PowerDistortion(Distortion):
     """The power distortion ``g(u) = u**gamma``, ``gamma in (0, 1]`` (coherent).
 
     ``gamma = 1`` is the mean; smaller ``gamma`` overweights the lower tail more. For
-    ``Z ~ U(0, 1)``, ``rho(Z) = gamma / (1 + gamma)``. Dabney et al.'s risk-averse "Pow"
-    distortion with ``eta < 0`` is ``gamma = 1 / (1 + |eta|)``. String form ``"power:GAMMA"``.
+    ``Z ~ U(0, 1)``, ``rho(Z) = gamma / (1 + gamma)``. This is Wang's proportional-hazard
+    transform; it is not Dabney et al.'s risk-averse "Pow" (``eta < 0``), whose distortion
+    ``g(u) = 1 - (1 - u)^(1 + |eta|)`` agrees with ``gamma = 1 / (1 + |eta|)`` in its value
+    on U(0, 1) only. String form ``"power:GAMMA"``.
 
     Parameters
     ----------

@@ -578,7 +578,9 @@ class EVaR(RiskMeasure):
     row in float32, then one in float64. The value is the objective at that root, corrected
     to second order (``_objective``); ``envelope`` iterates on to about 1e-12 (relative) in
     z*, and ``sum(q * v) = E_{q*}[Z]`` equals the value to about 1e-12 (relative to the
-    spread of Z).
+    spread of Z). Measured exceptions: where the weight of the lowest atom is below about
+    1e-20 and alpha near it, the value can exceed the exact one by up to 2e-11 (weights
+    1e-100 to 1e-20), 1e-9 (to 1e-200) and 1e-8 (to 1e-300) of the spread.
 
     References
     ----------

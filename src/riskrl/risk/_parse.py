@@ -6,7 +6,7 @@ import importlib
 import inspect
 import re
 
-from riskrl._validation import _init_parameter_names
+from riskrl._validation import Interval, _init_parameter_names
 from riskrl.errors import (
     InvalidParameterError,
     InvalidParameterTypeError,
@@ -122,13 +122,27 @@ def risk_measure(spec: str | RiskMeasure) -> RiskMeasure:
     values = []
     for pname, text in zip(params, args):
         try:
-            values.append(float(text))
+            if "_" in text:  # (float() reads '0_1' as 1.0: a typo would give another measure)
+                raise ValueError(text)
+            value = float(text)
         except ValueError:
             raise InvalidParameterError(
                 f"The {pname!r} of the risk measure {spec!r} must be a number (form {form!r}). "
                 f"Got {text!r} instead."
             ) from None
+        if integer_parameter(cls, pname) and value.is_integer():
+            value = int(value)  # a parameter constrained to ints comes back an int
+        values.append(value)
     return cls(*values)
+
+
+def integer_parameter(cls: type, name: str) -> bool:
+    """Whether ``cls``'s constraint on ``name`` allows ints and no other numbers."""
+    from numbers import Integral
+
+    rules = getattr(cls, "_parameter_constraints", {}).get(name, [])
+    types = [getattr(r, "type", None) for r in rules if isinstance(r, Interval)]
+    return bool(types) and all(t is not None and issubclass(t, Integral) for t in types)
 
 
 _GLUED = re.compile(r"([A-Za-z-]+?)[_=\s/,;]+([-+]?[\d.]+(?:e[-+]?\d+)?)", re.IGNORECASE)

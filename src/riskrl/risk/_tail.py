@@ -96,6 +96,8 @@ class CVaR(RiskMeasure):
             check_sorted_finite(vs, owner)
             k = alpha * n  # mass alpha in units of one atom (1/n)
             kf = min(int(math.floor(k)), n)
+            if kf == 0:  # the tail lies within the lowest atom: its value, exactly (k * v / k
+                return vs[..., 0].copy()  # loses digits where k is subnormal)
             with np.errstate(over="ignore", invalid="ignore"):
                 total = np.einsum("...i->...", vs[..., :kf])
                 if kf < n:
@@ -111,7 +113,14 @@ class CVaR(RiskMeasure):
         mass = self._tail_mass(ws)
         # (divided by the mass actually used, alpha up to rounding: exact translation
         # equivariance even where alpha is far below one ulp of the cumulative weights)
-        return np.einsum("...i,...i->...", vs, mass) / mass.sum(axis=-1)
+        total = mass.sum(axis=-1)
+        value = np.einsum("...i,...i->...", vs, mass) / total
+        tiny = total < 1e-290  # subnormal masses lose digits in the products: normalise first
+        if np.any(tiny):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q = mass / total[..., None]
+            value = np.where(tiny, np.einsum("...i,...i->...", vs, q), value)
+        return value
 
     def _tail_mass(self, ws: NDArray) -> NDArray:
         """min(p_(i), max(0, alpha - c_{i-1})) on sorted weights; c_{i-1} is the exclusive
