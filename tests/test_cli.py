@@ -52,6 +52,19 @@ def test_list(what, expected):
 RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
 
 
+def _user_error(tmp_path, args):
+    """The output of a command that must fail as a user error: exit 2, no traceback."""
+    (tmp_path / "typo.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n'
+                                        'episode = 3\n')
+    (tmp_path / "c.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n')
+    (tmp_path / "afile").write_text("not a folder")
+    result = invoke(*[a.replace("{tmp}", str(tmp_path)) for a in args])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    return result
+
+
 @pytest.mark.parametrize("args, match", [
     (["run", "--algo", "ra-ubc", "--env", "riskrl/TabularMDP-v0", "--out", "{tmp}/r"],
      "Did you mean 'ra-ucb'?"),
@@ -99,15 +112,8 @@ RUN = ["run", "--env", "riskrl/TabularMDP-v0", "--episodes", "3", "--out"]
      "teacher_kwargs are given but no algorithm of the grid (icvar-rm) learns from a"),
 ])
 def test_user_errors_exit_2_one_line_no_traceback(tmp_path, args, match):
-    (tmp_path / "typo.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n'
-                                        'episode = 3\n')
-    (tmp_path / "afile").write_text("not a folder")
-    match = match.replace("{tmp}", str(tmp_path))
-    result = invoke(*[a.replace("{tmp}", str(tmp_path)) for a in args])
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    assert result.exception is None or isinstance(result.exception, SystemExit)
-    assert match in result.output
+    result = _user_error(tmp_path, args)
+    assert match.replace("{tmp}", str(tmp_path)) in result.output
     assert len(result.output.strip().splitlines()) == 1
     assert len(result.output) < 600
     assert not (tmp_path / "r").exists() and not (tmp_path / "rp").exists()
@@ -522,8 +528,5 @@ def test_warnings_print_as_one_plain_line(tmp_path):
 def test_messages_name_the_flags_the_user_typed(tmp_path, args, match):
     """The messages named the functions behind the flags (evaluate_run's 'n_episodes',
     run_sweep's 'workers'), said '1 to 1 parameters', and suggested 'cvar' for 'cvar_1.5'."""
-    (tmp_path / "c.toml").write_text('algo = "kovi"\nenv = "riskrl/TabularMDP-v0"\n')
-    result = invoke(*[a.replace("{tmp}", str(tmp_path)) for a in args])
-    assert result.exit_code == 2, result.output
+    result = _user_error(tmp_path, args)
     assert match in result.output.replace("\n", " "), result.output
-    assert "Traceback" not in result.output

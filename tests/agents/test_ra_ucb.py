@@ -712,25 +712,22 @@ def test_a_broken_weak_simulator_is_named(fault, match):
         RAUCB(env, n_samples=5, length_scale=0.3).learn(3)
 
 
-@pytest.mark.parametrize("horizon", [2.5, 0, -1, True, "3", None])
-def test_an_unusable_horizon_is_refused(horizon):
-    """A float horizon was truncated for the clip while the env ran on; 0 'learned' nothing
-    and -1 gave a raw IndexError."""
-    env = SyntheticMDP(horizon=3)
-    env.horizon = horizon
-    for make in (lambda: RAUCB(env, n_samples=2), lambda: KOVI(env)):
-        with pytest.raises(InvalidParameterError, match=r"needs the env's horizon to be an int "
-                                                        rf">= 1 .* horizon={horizon!r}"):
-            make()
+_BAD_BOUNDS = r"reward_bounds to be finite .* r_min <= r_max"
 
 
-@pytest.mark.parametrize("bounds", [(1.0, -1.0), (0.0, np.inf), (np.nan, 1.0), ("a", 1.0)])
-def test_unusable_reward_bounds_are_refused(bounds):
+@pytest.mark.parametrize(("attr", "value", "match"), [
+    *(("reward_bounds", b, _BAD_BOUNDS)
+      for b in [(1.0, -1.0), (0.0, np.inf), (np.nan, 1.0), ("a", 1.0)]),
+    # a float horizon was truncated for the clip while the env ran on; 0 'learned' nothing
+    # and -1 gave a raw IndexError
+    *(("horizon", h, rf"needs the env's horizon to be an int >= 1 .* horizon={h!r}")
+      for h in [2.5, 0, -1, True, "3", None]),
+])
+def test_unusable_env_declarations_are_refused(attr, value, match):
     env = SyntheticMDP(horizon=3)
-    env.reward_bounds = bounds
+    setattr(env, attr, value)
     for make in (lambda: RAUCB(env, n_samples=2), lambda: KOVI(env)):
-        with pytest.raises(InvalidParameterError, match=r"reward_bounds to be finite .* "
-                                                        r"r_min <= r_max"):
+        with pytest.raises(InvalidParameterError, match=match):
             make()
 
 
