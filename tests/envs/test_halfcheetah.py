@@ -158,23 +158,33 @@ def test_bad_parameters(kwargs, match):
         RiskyHalfCheetahEnv(**kwargs)
 
 
-def test_bad_action_shape():
+def test_bad_action_shape_and_type():
+    """None said 'must have shape (6,)' (an InvalidParameterError, as for a short array)."""
     env = RiskyHalfCheetahEnv(horizon=5)
     env.reset(seed=0)
     with pytest.raises(InvalidParameterError, match=r"action must have shape \(6,\)"):
         env.step(np.zeros(3))
+    for bad in (None, "fast", ["a"] * 6):
+        with pytest.raises(TypeError, match=r"action must be an array of floats of shape "
+                                            r"\(6,\)"):
+            env.step(bad)
     env.close()
 
 
-@pytest.mark.parametrize("value", [np.nan, 1.5, -100.0])
-def test_bad_action_values(value):
+@pytest.mark.parametrize(("value", "match"), [
+    (np.nan, r"must be finite\. Got .* clipping does not help"),  # (ClipAction keeps NaN)
+    (np.inf, r"must be finite"),
+    (1.5, r"in the action box \[-1.0, 1.0\]\^6\. Got .*; clip it"),
+    (-100.0, r"in the action box"),
+])
+def test_bad_action_values(value, match):
     """Non-finite or out-of-box actions raise (MuJoCo clamped the control but charged the
     control cost of the raw action: -6000 against reward_bounds (-70.6, 20))."""
     env = RiskyHalfCheetahEnv(horizon=5)
     env.reset(seed=0)
     action = np.zeros(6)
     action[2] = value
-    with pytest.raises(InvalidParameterError, match=r"finite and in the action box \[-1.0, 1.0\]"):
+    with pytest.raises(InvalidParameterError, match=match):
         env.step(action)
     lo, hi = env.reward_bounds
     assert lo <= env.step(np.ones(6))[1] <= hi  # the box's corner is fine

@@ -239,6 +239,14 @@ def test_cvar_of_a_subnormal_tail_is_the_lowest_atom():
         assert CVaR(alpha)(v, w) == -1.37
         assert CVaR(alpha)(v) == -1.37
         assert float(CVaR(alpha).envelope(v, w) @ v) == -1.37
+    # weighted, an ordinary alpha within the lowest atom's weight: -3.1000000000000005 before
+    rng = np.random.default_rng(0)
+    assert CVaR(0.1)(np.array([-3.1, 0.5, 2.0]), w) == -3.1
+    for _ in range(200):
+        x = rng.normal(size=5)
+        p = rng.dirichlet(np.ones(5))
+        a = p[np.argmin(x)] * rng.random()
+        assert CVaR(a)(x, p) == x.min() and CVaR(a / 5)(x) == x.min()
     tiny = np.array([-3.649087780262811e-300, 1e-300])
     assert CVaR(1e-17)(tiny) == tiny[0]
     assert CVaR(0.3)(v) == pytest.approx(-1.37, abs=0)  # (0.9 atoms: still the lowest)

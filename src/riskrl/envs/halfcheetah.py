@@ -26,7 +26,12 @@ import numpy as np
 
 from riskrl._validation import Interval, validate_parameter
 from riskrl.envs._base import check_reset_options
-from riskrl.errors import EpisodeEndedError, InvalidParameterError, MissingDependencyError
+from riskrl.errors import (
+    EpisodeEndedError,
+    InvalidParameterError,
+    InvalidParameterTypeError,
+    MissingDependencyError,
+)
 
 __all__ = ["RiskyHalfCheetahEnv", "risky_forward_reward", "load_halfcheetah"]
 
@@ -188,6 +193,12 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
     keyword arguments (``ctrl_cost_weight``, ``reset_noise_scale``, ``frame_skip``, ``width``,
     ...) go to HalfCheetah-v5. Needs the ``riskrl[mujoco]`` extra.
 
+    Rendering (as HalfCheetah-v5's): ``render_mode="rgb_array"`` (and the depth modes) need
+    an OpenGL backend; on a machine without a display set ``MUJOCO_GL=egl`` before importing
+    mujoco. ``"human"`` needs a display: on a headless machine GLFW aborts the process (not
+    an exception), and so does ``gymnasium.utils.env_checker.check_env``, which builds the env
+    in every declared render mode: call ``check_env(env, skip_render_check=True)`` there.
+
     Version History
     ---------------
     * v0: initial version (HalfCheetah-v5, Gymnasium 1.x).
@@ -257,14 +268,22 @@ class RiskyHalfCheetahEnv(gymnasium.Env):
             raise EpisodeEndedError("RiskyHalfCheetahEnv.step called before reset() or after "
                                     "the episode ended; call reset() first.")
         action = np.asarray(action)
+        if action.dtype.kind not in "biuf":
+            got = action.item() if action.ndim == 0 else action
+            raise InvalidParameterTypeError(
+                f"RiskyHalfCheetahEnv.step: the action must be an array of floats of shape "
+                f"{self.action_space.shape}. Got {type(got).__name__} ({action!r}).")
         if action.shape != self.action_space.shape:
             raise InvalidParameterError(
                 f"RiskyHalfCheetahEnv.step: the action must have shape "
                 f"{self.action_space.shape}. Got shape {action.shape} ({action!r})."
             )
         box = self.action_space
-        if not (np.isfinite(action).all() and np.all(action >= box.low)
-                and np.all(action <= box.high)):
+        if not np.isfinite(action).all():
+            raise InvalidParameterError(
+                f"RiskyHalfCheetahEnv.step: the action must be finite. Got {action!r} (a "
+                "policy that outputs NaN or inf: clipping does not help).")
+        if not (np.all(action >= box.low) and np.all(action <= box.high)):
             # (MuJoCo would clamp the control but charge the control cost of the raw action,
             # outside reward_bounds; NaN makes the simulation unstable)
             raise InvalidParameterError(

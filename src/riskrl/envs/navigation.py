@@ -86,7 +86,8 @@ class RobotNavigationEnv(gymnasium.Env):
     Starting State
     --------------
     ``start`` (0.5, 0.5), or ``reset(options={"state": xy})`` for any position in the room
-    outside the cliff and the goal disc.
+    outside the goal disc (and outside an ``"absorbing"`` cliff; the inside of a
+    ``"penalty"`` or ``"restart"`` cliff is a legal state).
 
     Episode End
     -----------

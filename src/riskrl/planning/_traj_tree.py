@@ -142,18 +142,24 @@ def _checked_stats(stats: Any, shape: tuple, bound: int, embedding: Any, call: s
     entry would merge distinct histories (and give wrong values) silently."""
     arr = np.asarray(stats)
     name = type(embedding).__name__
-    if arr.shape != tuple(shape) or not (np.issubdtype(arr.dtype, np.integer) or (
-            np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr)))):
+    integral = arr.dtype.kind in "biu" or (arr.dtype.kind == "f" and bool(
+        np.all(np.isfinite(arr)) and np.all(np.abs(arr) < 2.0**62)
+        and np.all(arr == np.round(arr))))
+    if arr.shape != tuple(shape) or not integral:
         raise InvalidParameterError(
             f"{name}.{call} must return int statistics of shape {tuple(shape)}. Got "
-            f"{arr.dtype} of shape {arr.shape}.")
-    arr = arr.astype(np.int64)
-    if arr.size and (arr.min() < 0 or arr.max() >= bound):
-        bad = int(arr.max()) if arr.max() >= bound else int(arr.min())
+            f"{arr.dtype} of shape {arr.shape}"
+            + ("" if arr.shape != tuple(shape) else " that are not all whole numbers") + ".")
+    arr = arr.astype(np.int64, copy=False)
+    if arr.size and arr.min() < 0:
         raise InvalidParameterError(
-            f"{name}.{call} returned a statistic entry of {bad}; "
-            f"every entry must be in [0, stat_bound) = [0, {bound}) (the history tree merges "
-            "histories by that range: raise stat_bound).")
+            f"{name}.{call} returned a negative statistic entry ({int(arr.min())}); every "
+            f"entry must be in [0, stat_bound) = [0, {bound}).")
+    if arr.size and arr.max() >= bound:
+        raise InvalidParameterError(
+            f"{name}.{call} returned a statistic entry of {int(arr.max())}; every entry must "
+            f"be in [0, stat_bound) = [0, {bound}) (the history tree merges histories by that "
+            "range: raise stat_bound).")
     return arr
 
 

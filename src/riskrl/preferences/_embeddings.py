@@ -110,9 +110,9 @@ class TrajectoryEmbedding:
     defines
 
     - ``dim``: the length of phi(xi);
-    - ``stat_dim`` and ``stat_bound``: the statistic of a history so far is an int vector of
-      ``stat_dim`` entries, each in ``[0, stat_bound)`` (checked: the history tree merges
-      histories by a key built on that range);
+    - ``stat_dim`` and ``stat_bound``: the statistic of a history so far is an int (or bool)
+      vector of ``stat_dim`` entries, each in ``[0, stat_bound)`` (checked: the history tree
+      merges histories by a key built on that range);
     - ``initial_stat()`` (default zeros) and ``update(stats (n, stat_dim), step, states (n,),
       actions (n,)) -> (n, stat_dim)``: the statistic after one more step (return a new array);
     - ``features(stats (n, stat_dim)) -> (n, dim)``: phi(xi) from the statistic after H steps
@@ -426,7 +426,8 @@ def check_embedding(embedding: Any, owner: str, name: str = "embedding") -> Any:
         raise InvalidParameterTypeError(
             f"The {name!r} parameter of {owner} must be hashable (the planners cache its "
             f"history tree by it): make {type(embedding).__name__} a frozen dataclass "
-            "(@dataclass(frozen=True)), as the built-in embeddings are.") from None
+            "(@dataclass(frozen=True)) with hashable fields (tuples, not arrays or lists), as "
+            "the built-in embeddings are.") from None
     return embedding
 
 

@@ -253,8 +253,11 @@ class RiskMeasure:
         super().__init_subclass__(**kwargs)
         axioms = cls.__dict__.get("_axioms")
         if axioms is not None:
-            unknown = sorted(set(axioms) - COHERENT_AXIOMS) if isinstance(
-                axioms, (set, frozenset, tuple, list)) else [axioms]
+            if not isinstance(axioms, set | frozenset | tuple | list):
+                raise InvalidParameterTypeError(
+                    f"{cls.__name__}._axioms must be a frozenset of axiom names, e.g. "
+                    f"frozenset({{'monotone', 'translation'}}). Got {axioms!r}.")
+            unknown = sorted(set(axioms) - COHERENT_AXIOMS)
             if unknown:
                 raise InvalidParameterError(
                     f"{cls.__name__}._axioms holds {unknown!r}, which check_risk_measure "
@@ -387,8 +390,9 @@ class RiskMeasure:
         if back is None or type(back) is not type(self) or back != self:
             raise InvalidParameterTypeError(
                 f"{self!r} has no string form ({text!r} does not build it back: a subclass "
-                "needs its own _spec_name, and string forms hold float parameters); build it "
-                "in Python instead.")
+                "needs its own _spec_name, and string forms hold float parameters, so give "
+                "floats, e.g. 1.0 for 1, or constrain an int parameter with "
+                "Interval(Integral, ...)); build it in Python instead.")
         return text
 
     def get_params(self) -> dict[str, Any]:

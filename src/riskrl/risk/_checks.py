@@ -32,7 +32,8 @@ _AXIOM_CHECKS = frozenset({"concavity", "monotonicity", "positive homogeneity", 
 
 
 def _fail(rho: RiskMeasure, check: str, msg: str) -> AssertionError:
-    declared = any("_axioms" in vars(c) for c in type(rho).__mro__ if c is not RiskMeasure)
+    declared = "_axioms" in vars(rho) or any(
+        "_axioms" in vars(c) for c in type(rho).__mro__ if c is not RiskMeasure)
     hint = ""
     if check in _AXIOM_CHECKS and not declared:  # (a user's measure, typically)
         hint = (" (a measure claims every coherence axiom unless its class sets _axioms to "

@@ -115,6 +115,8 @@ class CVaR(RiskMeasure):
         # equivariance even where alpha is far below one ulp of the cumulative weights)
         total = mass.sum(axis=-1)
         value = np.einsum("...i,...i->...", vs, mass) / total
+        # a tail within the lowest atom is that atom, exactly (alpha v / alpha rounds)
+        value = np.where(mass[..., 0] == total, vs[..., 0], value)
         tiny = total < 1e-290  # subnormal masses lose digits in the products: normalise first
         if np.any(tiny):
             with np.errstate(invalid="ignore", divide="ignore"):
