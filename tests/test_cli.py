@@ -363,8 +363,9 @@ def test_list_risks_says_what_each_form_is():
     the measures' own classes and constraint tables."""
     from riskrl.risk import RISK_FORMS, risk_measure
 
-    lines = invoke("list", "risks").output.strip().splitlines()
+    *lines, own = invoke("list", "risks").output.strip().splitlines()
     assert len(lines) == len(RISK_FORMS)
+    assert own.startswith("(your own measure: 'module:name:P1:...'")
     for form, line in zip(RISK_FORMS, lines):
         assert line.split()[0] == form
         example = form.split(":")[0] + (":0.5" if ":" in form else "")

@@ -442,6 +442,9 @@ def list_(what: Annotated[str, Arg(help="envs, algos, risks or reproductions.")]
             width = max(map(len, RISK_FORMS))
             for form in RISK_FORMS:
                 typer.echo(f"{form.ljust(width)}  {RISK_FORM_DESCRIPTIONS[form]}")
+            typer.echo("(your own measure: 'module:name:P1:...', a RiskMeasure subclass with "
+                       "its own _spec_name in an importable module; help(riskrl.risk."
+                       "RiskMeasure))")
         else:
             from riskrl.experiments.reproductions import (
                 DESCRIPTIONS,

@@ -117,7 +117,8 @@ def _plot_bands(curves: Mapping[str, Any], path: str | os.PathLike, title: str, 
     _check_labels(curves, "curves")
     validate_parameter("smooth", smooth, [Interval(Integral, 1, None)], owner)
     fig, ax = _figure()
-    for (label, arr), color in zip(curves.items(), _colors(len(curves))):
+    styles = ("-", "--", "-.", ":")  # (identical curves stay visible under each other)
+    for i, ((label, arr), color) in enumerate(zip(curves.items(), _colors(len(curves)))):
         y = np.asarray(arr, dtype=np.float64)
         if y.ndim == 1:
             y = y[None, :]
@@ -134,8 +135,8 @@ def _plot_bands(curves: Mapping[str, Any], path: str | os.PathLike, title: str, 
             x = np.arange(1, y.shape[1] + 1)
         mean, lo, hi = t_interval(y, 0.95, axis=0)
         one = len(x) == 1  # a line through one point draws nothing: a marker and a bar
-        ax.plot(x, mean, color=color, lw=1.8, label=f"{label} (n={y.shape[0]})",
-                marker="o" if one else None)
+        ax.plot(x, mean, color=color, lw=1.8, ls=styles[i % len(styles)],
+                label=f"{label} (n={y.shape[0]})", marker="o" if one else None)
         if y.shape[0] > 1 and one:
             ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], color=color, capsize=4, lw=0,
                         elinewidth=1.5)
