@@ -598,3 +598,62 @@ def test_a_different_env_after_learn_is_refused():
         with pytest.raises(InvalidParameterError, match=r"dimensions \(18, 6\), but the agent "
                                                         r"was trained on \(17, 6\)"):
             call()
+
+
+class _Line(__import__("gymnasium").Env):
+    """A 1-D continuous env of a user's own: x += a, reward a - 0.1 a^2, ``horizon`` steps."""
+
+    def __init__(self, horizon=10, velocity=True):
+        from gymnasium import spaces
+
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.horizon, self.velocity = horizon, velocity
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.x = 0, float(self.np_random.normal())
+        return np.array([self.x, 0.0]), {}
+
+    def step(self, action):
+        v = float(np.asarray(action).ravel()[0])
+        self.x += v
+        self.t += 1
+        info = {"x_velocity": v} if self.velocity else {}
+        return (np.array([self.x, self.t / self.horizon]), v - 0.1 * v * v, False,
+                self.t >= self.horizon, info)
+
+
+def test_a_users_own_env_horizon_and_velocity_are_checked(tmp_path):
+    """An env of one's own made with horizon 7 under horizon=10 learned, saved env_kwargs
+    horizon=7, and the loaded agent could not learn ('env_kwargs sets horizon=7 ...'); the
+    advice 'set the horizon parameter instead' was wrong for such envs; an env without
+    info['x_velocity'] trained on zero features silently."""
+    import warnings
+
+    import gymnasium
+
+    gymnasium.register("riskrl_test/Line-v0", entry_point=_Line)
+    gymnasium.register("riskrl_test/NoVel-v0", entry_point=_Line, kwargs={"velocity": False})
+    try:
+        tiny = {**TINY, "horizon": 10}
+        env = gymnasium.make("riskrl_test/Line-v0", horizon=7)
+        with pytest.raises(InvalidParameterError, match=r"was made with horizon=7, but the "
+                                                        r"agent's own 'horizon' is 10: .* pass "
+                                                        r"horizon=7"):
+            DeepPbRL(env, **tiny)
+        agent = DeepPbRL(env, **{**tiny, "horizon": 7})
+        agent.learn(1)
+        agent.save(tmp_path / "a")
+        DeepPbRL.load(tmp_path / "a").learn(1)  # (it refused before)
+        with pytest.raises(InvalidParameterError, match=r"does not set the horizon of an env "
+                                                        r"that is not riskrl's: make them agree"):
+            DeepPbRL("riskrl_test/Line-v0", env_kwargs={"horizon": 5}, **tiny)
+        with pytest.warns(UserWarning, match=r"reports no info\['x_velocity'\]"):
+            DeepPbRL("riskrl_test/NoVel-v0", **tiny).learn(1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            DeepPbRL("riskrl_test/Line-v0", **tiny).learn(1)
+    finally:
+        for name in ("riskrl_test/Line-v0", "riskrl_test/NoVel-v0"):
+            gymnasium.registry.pop(name, None)

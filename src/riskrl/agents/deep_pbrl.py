@@ -66,6 +66,7 @@ ICML 2020, arXiv:2002.07530 (the local norm of the roll-back test).
 from __future__ import annotations
 
 import time
+import warnings
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any, ClassVar
@@ -307,14 +308,28 @@ class DeepPbRL(BaseAgent):
                 f"n_trajectories >= {int(np.ceil(2 / self.alpha))} (the pathwise estimator "
                 "works with a single tail pair)."
             )
+        from riskrl.envs import ENV_IDS
+
         horizon = (self.env_kwargs or {}).get("horizon") if isinstance(self.env_kwargs, dict) \
             else None
+        spec = getattr(self.env_id, "spec", None) if isinstance(self.env_id, gymnasium.Env) \
+            else None
+        env_id = spec.id if spec is not None else self.env_id
         if horizon is not None and horizon != self.horizon:
+            how = ("DeepPbRL sets the env's horizon from its 'horizon' parameter; set that one "
+                   "instead." if env_id in ENV_IDS else
+                   "DeepPbRL runs trajectories of 'horizon' steps and does not set the horizon "
+                   "of an env that is not riskrl's: make them agree.")
             raise InvalidParameterError(
                 "The 'env_kwargs' parameter of DeepPbRL sets horizon="
-                f"{horizon!r}, but the agent's own 'horizon' is {self.horizon!r}: DeepPbRL "
-                "sets the env's horizon from its 'horizon' parameter; set that one instead."
-            )
+                f"{horizon!r}, but the agent's own 'horizon' is {self.horizon!r}: {how}")
+        own = (spec.kwargs or {}).get("horizon") if spec is not None else None
+        if own is not None and env_id not in ENV_IDS and own != self.horizon:
+            raise InvalidParameterError(
+                f"The env passed as 'env_id' to DeepPbRL was made with horizon={own!r}, but "
+                f"the agent's own 'horizon' is {self.horizon!r}: DeepPbRL runs trajectories of "
+                "'horizon' steps and does not set the horizon of an env that is not riskrl's "
+                f"(a saved agent would not load back): pass horizon={own!r}.")
 
     def _env_spec(self) -> tuple[str, dict[str, Any]]:
         from riskrl.envs import ENV_IDS
@@ -354,6 +369,14 @@ class DeepPbRL(BaseAgent):
                     f"DeepPbRL acts in the box [-1, 1]^d; {env_id!r} has the action box "
                     f"[{act.low.tolist()}, {act.high.tolist()}]. Register the env wrapped in "
                     "gymnasium.wrappers.RescaleAction(env, -1.0, 1.0) and pass that id.")
+            env.reset(seed=0)
+            info = env.step(np.zeros(act.shape, dtype=act.dtype))[4]
+            if "x_velocity" not in info:
+                warnings.warn(
+                    f"DeepPbRL: {env_id!r} reports no info['x_velocity'], so the velocity "
+                    f"features of features={self.features!r} are 0 on every step and the "
+                    "reward model sees only the others (report it in the env's step info, "
+                    "as HalfCheetah does).", UserWarning, stacklevel=4)
             return int(obs.shape[0]), int(act.shape[0])
         finally:
             env.close()
