@@ -85,6 +85,20 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 of named arrays (names, dtypes, shapes and bytes, in name order): what a saved
+    agent's ``params.json`` records of its ``state.npz``, so that ``load`` can tell an edited
+    or mismatched file."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for key in sorted(arrays):
+        arr = np.ascontiguousarray(arrays[key])
+        digest.update(f"{key}\0{arr.dtype.str}\0{arr.shape}\0".encode())
+        digest.update(memoryview(arr.reshape(-1)).cast("B"))
+    return digest.hexdigest()
+
+
 def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read every array of an ``.npz`` file, refusing pickled content."""
     with np.load(path, allow_pickle=False) as data:

@@ -135,3 +135,17 @@ def test_single_row_product_takes_gemv_and_matches_the_panels(monkeypatch):
     panels = np.empty((1, 4093))
     _blas._gemm_panels(_blas._cblas_dgemm(), w, B, panels)
     np.testing.assert_allclose(got, panels, rtol=1e-12, atol=1e-12)
+
+
+def test_mismatched_sizes_raise_instead_of_corrupting_memory():
+    """trmv/trmm read and write by the factor's size through ctypes: a factor larger than the
+    vector (a tampered saved agent) used to write past its end ('malloc(): invalid size')."""
+    F = np.asfortranarray(np.tril(np.ones((5, 5))))
+    with pytest.raises(ValueError, match=r"factor has shape \(5, 5\) but x has shape \(3,\)"):
+        _blas.trmv_lower(F, np.ones(3))
+    with pytest.raises(ValueError, match=r"factor has shape \(5, 5\) but K's rows have shape \(4,\)"):
+        _blas.trmm_right_transposed(F, np.ones((2, 4)))
+    with pytest.raises(ValueError, match=r"factor has shape \(5, 4\)"):
+        _blas.trmv_lower(np.asfortranarray(np.ones((5, 4))), np.ones(5))
+    x = np.arange(5.0)
+    assert np.array_equal(_blas.trmv_lower(F, x.copy()), np.cumsum(x))

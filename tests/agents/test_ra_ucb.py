@@ -552,11 +552,15 @@ def test_act_takes_one_observation():
     ("params", {"kernel": "foo"}, r"params.json' holds an invalid parameter: The 'kernel'"),
     ("params", {"length_scale": -1.0}, r"invalid parameter: The 'length_scale'"),
     ("params", {"beta": -5.0}, r"invalid parameter: The 'beta'"),
-    ("state", {"beta": np.array(50.0)}, r"state.npz' holds arrays that a RAUCB does not save: \['beta'\]"),
+    ("state", {"beta": np.array(50.0)}, r"state.npz' does not match .*params.json' \(its "
+                                         r"checksum differs\)"),
+    ("older state", {"beta": np.array(50.0)},
+     r"state.npz' holds arrays that a RAUCB does not save: \['beta'\]"),
 ])
 def test_load_refuses_edited_files(tmp_path, where, edit, match):
     """load used to build whatever params.json said (Q changed by up to 1.3) and set every
-    array of state.npz as an attribute (agent.beta = array(50.))."""
+    array of state.npz as an attribute (agent.beta = array(50.)). A file of an older version
+    (no checksum in params.json) is still read, and checked array by array."""
     import json
 
     from riskrl._io import read_npz, write_npz
@@ -565,14 +569,80 @@ def test_load_refuses_edited_files(tmp_path, where, edit, match):
     agent = RAUCB(env, n_samples=3, length_scale=0.3)
     agent.learn(5)
     agent.save(tmp_path / "a")
+    meta = json.loads((tmp_path / "a" / "params.json").read_text())
     if where == "params":
-        meta = json.loads((tmp_path / "a" / "params.json").read_text())
         meta["params"].update(edit)
-        (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
     else:
         arrays = read_npz(tmp_path / "a" / "state.npz")
         write_npz(tmp_path / "a" / "state.npz", {**arrays, **edit})
+    if where == "older state":
+        del meta["state_sha256"]
+    (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
     with pytest.raises(InvalidParameterError, match=match):
+        RAUCB.load(tmp_path / "a", env)
+
+
+def _tampered(arrays):
+    """Edits of a saved RA-UCB's arrays that load used to take: they corrupted memory (a group
+    index off by 7: 'malloc(): invalid size', exit 134), raised raw errors, or gave a Q off by
+    0.3-0.55 without a word."""
+    a = {k: v.copy() for k, v in arrays.items()}
+    return {
+        "center_groups_ + 7": {**a, "center_groups_": a["center_groups_"] + 7},
+        "factors_ truncated": {**a, "factors_": a["factors_"][:-5]},
+        "factors_ doubled": {**a, "factors_": np.concatenate([a["factors_"]] * 2)},
+        "alpha_ short": {**a, "alpha_": a["alpha_"][:-1]},
+        "alpha_ NaN": {**a, "alpha_": np.where(np.arange(len(a["alpha_"])) == 0, np.nan,
+                                               a["alpha_"])},
+        "alpha_ missing": {k: v for k, v in a.items() if k != "alpha_"},
+        "centers_ 3 columns": {**a, "centers_": np.hstack([a["centers_"], a["centers_"][:, :1]])},
+        "center_layers_ rolled": {**a, "center_layers_": np.roll(a["center_layers_"], 1)},
+        "factor step out of range": {**a, "factor_meta_": a["factor_meta_"] + [[9, 0, 0, 0]]},
+        "clip_ cut": {**a, "clip_": a["clip_"][:, :3]},
+        "lam_ NaN": {**a, "lam_": np.array(np.nan)},
+        "action kernel": {**a, "action_kernel_": a["action_kernel_"] * 0.5},
+    }
+
+
+@pytest.mark.parametrize("case", [
+    "center_groups_ + 7", "factors_ truncated", "factors_ doubled", "alpha_ short", "alpha_ NaN",
+    "alpha_ missing", "centers_ 3 columns", "center_layers_ rolled", "factor step out of range",
+    "clip_ cut", "lam_ NaN", "action kernel"])
+def test_load_checks_the_arrays_of_files_without_checksum(tmp_path, case):
+    """Files of older versions carry no checksum: their arrays must still fit together before
+    the BLAS calls read and write by their sizes."""
+    import json
+
+    from riskrl._io import read_npz, write_npz
+
+    env = SyntheticMDP(horizon=3)
+    agent = RAUCB(env, n_samples=2, length_scale=0.3, beta=0.7, seed=1)
+    agent.learn(30)
+    agent.save(tmp_path / "a")
+    meta = json.loads((tmp_path / "a" / "params.json").read_text())
+    del meta["state_sha256"]
+    (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
+    RAUCB.load(tmp_path / "a", env)  # the untouched older file loads
+    write_npz(tmp_path / "a" / "state.npz", _tampered(read_npz(tmp_path / "a" / "state.npz"))[case])
+    with pytest.raises(InvalidParameterError, match=r"RAUCB.load: the saved state.npz is "
+                                                    r"inconsistent \(.+\): the file was changed"):
+        RAUCB.load(tmp_path / "a", env)
+
+
+def test_load_refuses_an_action_kernel_other_than_the_trained_one(tmp_path):
+    """params.json edited to action_kernel="delta" for an agent trained with a matrix used to
+    load and give a Q off by 0.5 (the checksum covers state.npz only)."""
+    import json
+
+    env = SyntheticMDP(horizon=3)
+    agent = RAUCB(env, n_samples=2, length_scale=0.3, action_kernel=0.5 + 0.5 * np.eye(4))
+    agent.learn(10)
+    agent.save(tmp_path / "a")
+    meta = json.loads((tmp_path / "a" / "params.json").read_text())
+    meta["params"]["action_kernel"] = "delta"
+    (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
+    with pytest.raises(InvalidParameterError, match=r"action_kernel_ differs from the "
+                                                    r"action_kernel of params.json"):
         RAUCB.load(tmp_path / "a", env)
 
 

@@ -97,6 +97,27 @@ def test_save_load_round_trip(tmp_path):
     np.testing.assert_array_equal(back.table_, agent.table_)
 
 
+def test_load_refuses_a_state_from_another_save(tmp_path):
+    """params.json records a SHA-256 of state.npz's arrays: a state.npz edited after saving,
+    or copied from another save, used to load as if it were the agent's own."""
+    import hashlib
+    import json
+
+    a, b = _Agent("E", beta=0.5), _Agent("E", beta=0.5)
+    a.learn(5), b.learn(6)
+    a.save(tmp_path / "a"), b.save(tmp_path / "b")
+    meta = json.loads((tmp_path / "a" / "params.json").read_text())
+    digest = hashlib.sha256(b"table_\0<f8\0(5,)\0" + a.table_.tobytes()).hexdigest()
+    assert meta["state_sha256"] == digest  # an independent re-derivation of the recorded sum
+    (tmp_path / "a" / "state.npz").write_bytes((tmp_path / "b" / "state.npz").read_bytes())
+    with pytest.raises(InvalidParameterError, match=r"state.npz' does not match .*params.json' "
+                                                    r"\(its checksum differs\)"):
+        _Agent.load(tmp_path / "a", env="E")
+    del meta["state_sha256"]  # a file of an older version: no checksum, loaded as it is
+    (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
+    np.testing.assert_array_equal(_Agent.load(tmp_path / "a", env="E").table_, b.table_)
+
+
 def test_load_refuses_other_class(tmp_path):
     class Other(_Agent):
         pass

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from riskrl._io import read_json, read_npz, write_json, write_npz
+from riskrl._io import arrays_digest, read_json, read_npz, write_json, write_npz
 from riskrl._validation import _init_parameter_names, get_params, validate_params
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
 
@@ -212,18 +212,27 @@ class BaseAgent:
     def _param_from_json(cls, name: str, value: Any) -> Any:
         return value
 
+    def _saved_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays ``save`` writes to ``state.npz`` (those of ``_state_attributes``)."""
+        return {name: getattr(self, name) for name in self._state_attributes
+                if getattr(self, name, None) is not None}
+
     def save(self, path: str | os.PathLike) -> Path:
-        """Write ``path/params.json`` and ``path/state.npz`` (atomic, no pickle)."""
+        """Write ``path/state.npz`` and ``path/params.json`` (atomic, no pickle).
+
+        ``params.json`` records a SHA-256 of the arrays (``"state_sha256"``): ``load`` refuses
+        a ``state.npz`` that was changed after saving or comes from another save.
+        """
         path = Path(path)
         params = {
             k: self._param_to_json(k, v)
             for k, v in self.get_params().items()
             if k not in self._not_saved_params
         }
-        write_json(path / "params.json", {"class": type(self).__name__, "params": params})
-        arrays = {name: getattr(self, name) for name in self._state_attributes
-                  if getattr(self, name, None) is not None}
+        arrays = {name: np.asarray(value) for name, value in self._saved_arrays().items()}
         write_npz(path / "state.npz", arrays)
+        write_json(path / "params.json", {"class": type(self).__name__, "params": params,
+                                          "state_sha256": arrays_digest(arrays)})
         return path
 
     @classmethod
@@ -245,6 +254,13 @@ class BaseAgent:
             raise InvalidParameterError(
                 f"{path} holds a {meta['class']!r} agent, not a {cls.__name__!r}."
             )
+        digest = meta.get("state_sha256")  # (absent from files of older versions)
+        if digest is not None and digest != arrays_digest(state):
+            raise InvalidParameterError(
+                f"{cls.__name__}.load: {str(path / 'state.npz')!r} does not match "
+                f"{str(path / 'params.json')!r} (its checksum differs): the arrays were changed "
+                "after saving, or the two files come from different saves. Save the agent "
+                "again.")
         first = next(iter(_init_parameter_names(cls)), None)
         if env is None and first in cls._not_saved_params:  # (before anything else is said)
             raise InvalidParameterError(

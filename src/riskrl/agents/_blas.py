@@ -149,6 +149,7 @@ def trmv_lower(F: np.ndarray, x: np.ndarray, trans: bool = False) -> np.ndarray:
     -------
     x
     """
+    _check_square(F, x.shape, "x has shape")
     fn = _cblas_dtrmv()
     n = F.shape[0]
     if fn is None or not (_column_major(F) and x.flags.c_contiguous and x.dtype == np.float64):
@@ -167,6 +168,14 @@ def _call(fn: Any, Finv: np.ndarray, K: np.ndarray) -> None:
     lda = max(1, Finv.strides[1] // 8) if n > 1 else 1
     fn(_ROW_MAJOR, _RIGHT, _UPPER, _NO_TRANS, _NON_UNIT, N, n, 1.0,
        Finv.ctypes.data, lda, K.ctypes.data, n)
+
+
+def _check_square(F: np.ndarray, shape: tuple, what: str) -> None:
+    """F must be an (n, n) matrix and ``shape`` (that of the operand) end in n: the ctypes
+    calls read and write by these sizes, so a mismatch would corrupt memory, not raise."""
+    if F.ndim != 2 or F.shape[0] != F.shape[1] or tuple(shape[-1:]) != F.shape[:1]:
+        raise ValueError(f"the triangular factor has shape {F.shape} but {what} "
+                         f"{tuple(shape)}: sizes must match")
 
 
 def _column_major(F: np.ndarray) -> bool:
@@ -255,6 +264,7 @@ def trmm_right_transposed(Finv: np.ndarray, K: np.ndarray) -> np.ndarray:
         leading block of a Fortran-ordered buffer)
     K : ndarray of shape (N, n), C-contiguous float64 (overwritten)
     """
+    _check_square(Finv, K.shape[1:], "K's rows have shape")
     fn = _cblas_dtrmm()
     if fn is None or not (K.flags.c_contiguous and _column_major(Finv)):
         return _scipy_dtrmm(1.0, np.asfortranarray(Finv), K.T, side=0, lower=1, overwrite_b=1)

@@ -11,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from riskrl.agents._kernel_ridge import quad_terms
-from riskrl.agents._kernels import StateKernel
+from riskrl.agents._kernels import StateKernel, action_kernel_matrix
 from riskrl.errors import InvalidParameterError
 
 __all__ = ["Layer", "grow", "export_state", "restore_state", "LoadedGroup", "RegretTracker"]
@@ -128,12 +128,13 @@ def restore_state(agent: Any) -> None:
             f"on: it has {_describe(sig)}; the saved agent needs {_describe(np.asarray(saved))}.")
     A = int(env.action_space.n)
     agent.n_actions_ = A
-    agent.horizon_ = int(agent.clip_.shape[1] - 1)
     obs = env.observation_space
     if isinstance(obs, spaces.Discrete):
         agent._raw = ((), np.int64, 1)
     else:
         agent._raw = (tuple(obs.shape), np.float64, int(np.prod(obs.shape)))
+    _check_saved_arrays(agent, A)
+    agent.horizon_ = int(agent.clip_.shape[1] - 1)
     agent.lam_ = float(agent.lam_)
     agent._delta = isinstance(agent.action_kernel, str)
     agent._kernel = StateKernel(agent.kernel, agent.length_scale, getattr(agent, "nu", 2.5))
@@ -160,6 +161,76 @@ def restore_state(agent: Any) -> None:
         layer.alpha = agent.alpha_[sel]
         agent._set_W_mu(layer)
         agent._layers.append(layer)
+
+
+def _check_saved_arrays(agent: Any, A: int) -> None:
+    """The arrays of a loaded ``state.npz`` must fit together and with ``params.json``: the
+    factors are used through BLAS calls that read and write by their sizes, so a mismatch
+    would corrupt memory or give a wrong Q silently (files of older versions carry no
+    checksum; see ``BaseAgent.load``)."""
+    owner = type(agent).__name__
+
+    def bad(what: str) -> InvalidParameterError:
+        return InvalidParameterError(
+            f"{owner}.load: the saved state.npz is inconsistent ({what}): the file was "
+            "changed after saving, or its arrays come from different saves. Save the agent "
+            "again.")
+
+    def arr(name: str, ndim: int, kind: str) -> np.ndarray:
+        if getattr(agent, name, None) is None:
+            raise bad(f"{name} is missing")
+        x = np.asarray(getattr(agent, name))
+        if x.ndim != ndim or x.dtype.kind not in kind:
+            raise bad(f"{name} has shape {x.shape} and dtype {x.dtype}")
+        if x.dtype.kind == "f" and not np.isfinite(x).all():
+            raise bad(f"{name} holds NaN or infinite values")
+        return x
+
+    clip, lam = arr("clip_", 2, "f"), arr("lam_", 0, "f")
+    H = int(getattr(agent.env, "unwrapped", agent.env).horizon)
+    if clip.shape != (2, H + 1) or not (clip[0] <= clip[1]).all():
+        raise bad(f"clip_ has shape {clip.shape}, not (2, horizon + 1) = (2, {H + 1}) with "
+                  "lower <= upper bounds")
+    if not lam > 0:
+        raise bad(f"lam_ = {float(lam)!r} is not positive")
+    if not np.array_equal(arr("action_kernel_", 2, "f"),
+                          action_kernel_matrix(agent.action_kernel, A, owner)):
+        raise bad("action_kernel_ differs from the action_kernel of params.json")
+    delta = isinstance(agent.action_kernel, str)
+    n_groups = A if delta else 1
+    d = agent._raw[2]
+    centers = arr("centers_", 2, "f")
+    N = centers.shape[0]
+    if centers.shape[1] != d:
+        raise bad(f"centers_ has shape {centers.shape}, not (n, {d})")
+    ints = {name: arr(name, 1, "iu") for name in
+            ("center_actions_", "center_groups_", "center_layers_")}
+    alpha = arr("alpha_", 1, "f")
+    if any(len(x) != N for x in (*ints.values(), alpha)):
+        raise bad(f"center arrays of lengths {[len(x) for x in (*ints.values(), alpha)]} "
+                  f"for {N} centers")
+    a, g, h = ints["center_actions_"], ints["center_groups_"], ints["center_layers_"]
+    if N and not (a.min() >= 0 and a.max() < A and h.min() >= 0 and h.max() < H
+                  and np.array_equal(g, a if delta else np.zeros_like(a))):
+        raise bad("center actions, groups or steps out of range")
+    meta, factors = arr("factor_meta_", 2, "f"), arr("factors_", 1, "f")
+    if meta.shape[1:] != (4,):
+        raise bad(f"factor_meta_ has shape {meta.shape}, not (k, 4)")
+    fh, fg, size = meta[:, 0], meta[:, 1], meta[:, 2]
+    if len(meta) and not ((meta[:, :3] == np.round(meta[:, :3])).all() and fh.min() >= 0
+                          and fh.max() < H and fg.min() >= 0 and fg.max() < n_groups
+                          and size.min() >= 1):
+        raise bad("factor steps, groups or sizes out of range")
+    if int((size ** 2).sum()) != factors.size:
+        raise bad(f"factor_meta_ describes {int((size ** 2).sum())} factor entries, "
+                  f"factors_ holds {factors.size}")
+    counts = np.zeros((H, n_groups), dtype=np.int64)
+    np.add.at(counts, (h, g), 1)
+    terms = np.zeros((H, n_groups), dtype=np.int64)
+    np.add.at(terms, (fh.astype(np.intp), fg.astype(np.intp)), 1)
+    sized = counts[fh.astype(np.intp), fg.astype(np.intp)]
+    if not (np.array_equal(size, sized) and np.array_equal(terms > 0, counts > 0)):
+        raise bad("the factors' sizes do not match the numbers of centers per step and group")
 
 
 class LoadedGroup:

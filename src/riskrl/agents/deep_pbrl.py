@@ -74,7 +74,6 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 
-from riskrl._io import read_npz, write_npz
 from riskrl._validation import InstanceOf, Interval, NoneOk, StrOptions, check_observations
 from riskrl.agents._base import BaseAgent, History, check_learn_options
 from riskrl.agents._deep_policy import (
@@ -689,11 +688,12 @@ class DeepPbRL(BaseAgent):
         reward model's ``state_dict`` tensors as NumPy arrays (no pickle, no ``torch.save``)."""
         self._check_learned()
         self._check_structure("save")
-        path = super().save(path)
-        arrays = read_npz(path / "state.npz")
+        return super().save(path)
+
+    def _saved_arrays(self) -> dict[str, np.ndarray]:
+        arrays = super()._saved_arrays()
         arrays.update({_REWARD_PREFIX + k: v for k, v in reward_state(self.reward_model_).items()})
-        write_npz(path / "state.npz", arrays)
-        return path
+        return arrays
 
     @classmethod
     def _saved_array(cls, name: str) -> bool:
