@@ -350,6 +350,26 @@ def test_nystrom_low_rank_respects_its_rank():
     assert agent.cache_bytes_ == sum(lay.cache.nbytes for lay in agent._layers[:-1]) <= 16 * 2 * 32 * 8
 
 
+@pytest.mark.parametrize(("n_landmarks", "per_block"), [(5, [2, 2, 1]), (4, [2, 1, 1]),
+                                                        (3, [1, 1, 1]), (256, [86, 85, 85])])
+def test_nystrom_rank_is_at_most_n_landmarks_per_step(n_landmarks, per_block):
+    """Each action block used to get ceil(n_landmarks / A): 2 + 2 + 2 landmarks at a step
+    for n_landmarks=5 on 3 actions, 258 for the default 256."""
+    env = RandomStart(horizon=3)
+    env.action_space = gymnasium.spaces.Discrete(3)
+    agent = RAUCB(env, solver="nystrom", n_landmarks=n_landmarks, landmark_tol=0.0,
+                  n_samples=2, length_scale=0.2, seed=0)
+    agent.learn(40 if n_landmarks < 10 else 3)
+    assert [g.capacity for g in agent._layers[0].groups] == per_block
+    for layer in agent._layers:
+        assert layer.n <= n_landmarks
+        assert all(g.n_centers <= c for g, c in zip(layer.groups, per_block, strict=True))
+    with pytest.raises(InvalidParameterError, match=r"'n_landmarks' parameter of RAUCB must be "
+                                                    r"at least the number of action blocks, 3"):
+        RAUCB(env, solver="nystrom", n_landmarks=2).learn(1)
+    RAUCB(env, solver="nystrom", n_landmarks=1, action_kernel=np.eye(3)).learn(2)  # one block
+
+
 # ------------------------------------------------------------------------------- tabular
 @pytest.mark.slow
 def test_tabular_onehot_learns_with_sublinear_regret():

@@ -189,17 +189,23 @@ class KernelOVI(BaseAgent):
         self._n_groups = A if self._delta else 1
         self._group_of = np.arange(A) if self._delta else np.zeros(A, dtype=np.intp)
         self._group_actions = [np.flatnonzero(self._group_of == g) for g in range(self._n_groups)]
+        if self._solver() == "nystrom" and int(self.n_landmarks) < self._n_groups:
+            raise InvalidParameterError(
+                f"The 'n_landmarks' parameter of {self._owner} must be at least the number of "
+                f"action blocks, {self._n_groups} (one per action with the delta action kernel: "
+                f"n_landmarks is the rank per step, split across them). Got "
+                f"{self.n_landmarks!r} instead.")
         m = self._m()
         self._layers = [_Layer(d, raw_shape, raw_dtype, m, A,
-                               [self._new_group() for _ in range(self._n_groups)])
+                               [self._new_group(g) for g in range(self._n_groups)])
                         for _ in range(H)]
         # Caches (per group of step h + 1: its centers x the kept next states of step h) grow
         # by doubling up to these; past max_cache_gb they are dropped (streamed mode).
         if self._solver() == "exact":  # one center per step and episode
             per_group, per_layer = n_episodes, n_episodes
         else:
-            per_group = self._group_capacity()
-            per_layer = self._n_groups * per_group
+            per_group = max(self._group_capacities())
+            per_layer = sum(self._group_capacities())
         self._cached = self._resample() == "once" and not self._finite
         self.cache_bytes_ = 0  # peak bytes held by the caches
         self.cache_bytes_read_ = 0  # bytes of the caches read by the products
@@ -217,13 +223,17 @@ class KernelOVI(BaseAgent):
     def _base_env(self) -> Any:
         return getattr(self.env, "unwrapped", self.env)
 
-    def _group_capacity(self) -> int:
-        return max(1, -(-int(self.n_landmarks) // self._n_groups))
+    def _group_capacities(self) -> list[int]:
+        """Landmarks per action block: ``n_landmarks`` per step split as evenly as it goes
+        (the first ``n_landmarks % G`` blocks take one more)."""
+        n, G = int(self.n_landmarks), self._n_groups
+        return [n // G + (g < n % G) for g in range(G)]
 
-    def _new_group(self):
+    def _new_group(self, g: int):
         if self._solver() == "exact":
             return ExactGroup(self.lam_)
-        return NystromGroup(self.lam_, self._group_capacity(), self.landmark_tol, self._raw[2])
+        return NystromGroup(self.lam_, self._group_capacities()[g], self.landmark_tol,
+                            self._raw[2])
 
     # --- kernels ------------------------------------------------------------------------------
     def _scale(self, raw: np.ndarray) -> np.ndarray:

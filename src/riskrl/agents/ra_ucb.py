@@ -124,7 +124,9 @@ class RAUCB(KernelOVI):
     nu : {0.5, 1.5, 2.5}, default=2.5
         Matérn smoothness (kernel="matern" only).
     n_landmarks : int >= 1, default=256
-        Nyström rank per step (split evenly across the action blocks).
+        Nyström rank per step: at most this many landmarks per step, split as evenly as it
+        goes across the action blocks (A blocks for the delta action kernel, so at least A;
+        one block for an action-kernel matrix).
     landmark_tol : float in [0, 1), default=0.05
         A data point becomes a landmark if its Nyström residual variance exceeds this
         fraction of its prior variance (and the block has room).
