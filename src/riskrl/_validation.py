@@ -123,7 +123,8 @@ class InstanceOf:
 
     def __str__(self) -> str:
         types = self.types if isinstance(self.types, tuple) else (self.types,)
-        return "an instance of " + " or ".join(t.__name__ for t in types)
+        names = dict.fromkeys(t.__name__ for t in types)  # (numpy.bool_ is also 'bool')
+        return "an instance of " + " or ".join(names)
 
 
 class _CallableConstraint:
@@ -235,7 +236,8 @@ def check_observations(observations: Any, owner: str, *, shape: tuple[int, ...] 
         The number of states of a Discrete space (then values must be integers in
         ``[0, n_states)``).
     batch : bool, default=True
-        Whether a Box batch ``(N, *shape)`` is accepted (False: one observation only).
+        Whether a batch is accepted (False: one observation only; for a Discrete space the
+        caller checks that, and the message asks for one state).
 
     Returns
     -------
@@ -261,7 +263,8 @@ def check_observations(observations: Any, owner: str, *, shape: tuple[int, ...] 
                 flat.size and (flat.min() < 0 or flat.max() >= n_states)):
             raise InvalidParameterError(
                 f"The observation passed to {owner} must be a state (an int) in "
-                f"[0, {n_states - 1}], or a 1-d array of them. Got {observations!r}.")
+                f"[0, {n_states - 1}]" + (", or a 1-d array of them" if batch else "")
+                + f". Got {observations!r}.")
         return flat.astype(np.intp)
     shape = tuple(shape or ())
     if arr.shape == shape:
@@ -299,4 +302,4 @@ def check_state(observation: Any, n_states: int, owner: str) -> int:
         raise InvalidParameterError(
             f"The observation passed to {owner} must be one state (an int) in "
             f"[0, {n_states - 1}]. Got {observation!r}.")
-    return int(check_observations(observation, owner, n_states=n_states)[0])
+    return int(check_observations(observation, owner, n_states=n_states, batch=False)[0])

@@ -164,3 +164,41 @@ def test_regret_is_re_derivable_from_the_recorded_start_states():
         V_pi = nested_policy_value(model, rho, hist.extra["policy"][k])
         assert hist.regret[k] == pytest.approx(V_star[0, starts[k]] - V_pi[0, starts[k]],
                                                abs=1e-12)
+
+
+def test_a_save_from_the_callback_holds_the_plan_of_its_counts(tmp_path):
+    """q_ was planned only after the last episode: a callback's save paired the counts so far
+    with the previous learn's Qbar (or none: the loaded agent said 'not trained')."""
+    model = random_mdp(3, 2, 3, 0)
+    saved = {}
+
+    def save_at_9(agent, k):
+        if k == 9:
+            agent.save(tmp_path / "mid")
+            saved["q"] = agent._plan(agent.counts_.copy(), 20)
+
+    fresh = ICVaRRM(model, alpha=0.3, bonus_scale=0.05)
+    fresh.learn(20, callback=save_at_9)
+    back = ICVaRRM.load(tmp_path / "mid", model)
+    assert back.counts_.sum() == 10 * model.horizon
+    np.testing.assert_array_equal(back.q_, saved["q"])
+    assert back.act(0, 0) == int(np.argmax(saved["q"][0, 0]))
+    # the same run without the callback: same returns, and q_ is the plan of all 20 episodes
+    again = ICVaRRM(model, alpha=0.3, bonus_scale=0.05)
+    np.testing.assert_array_equal(again.learn(20).returns, fresh.history_.returns)
+    np.testing.assert_array_equal(again.q_, again._plan(again.counts_, 20))
+
+
+def test_load_refuses_a_model_of_another_size(tmp_path):
+    """A model with another S, A or H used to load: with A = 3 the evaluation ran on it, with
+    S = 5 it failed later saying the state must be in [0, 2]."""
+    agent = ICVaRRM(random_mdp(3, 2, 3, 0))
+    agent.learn(3)
+    agent.save(tmp_path / "a")
+    ICVaRRM.load(tmp_path / "a", random_mdp(3, 2, 3, 5))  # another model of the same size
+    for S, A, H in [(3, 3, 3), (5, 2, 3), (3, 2, 4)]:
+        with pytest.raises(InvalidParameterError, match=rf"model passed has \(H, S, A\) = "
+                                                        rf"\({H}, {S}, {A}\), but the saved "
+                                                        r"agent was trained on one with \(H, S, A\) "
+                                                        r"= \(3, 3, 2\)"):
+            ICVaRRM.load(tmp_path / "a", random_mdp(S, A, H, 0))

@@ -183,3 +183,22 @@ def test_dir_of_lazy_packages_lists_every_public_name():
     for module in (riskrl.envs, riskrl.agents):
         assert set(module.__all__) <= set(dir(module))
     assert {"ENV_IDS", "has_weak_simulator", "RobotNavigationEnv"} <= set(dir(riskrl.envs))
+
+
+def test_instance_of_names_each_type_once():
+    """numpy.bool_ is also called 'bool': the message read 'an instance of bool or bool'."""
+    assert str(InstanceOf((bool, np.bool_))) == "an instance of bool"
+    assert str(InstanceOf((int, np.integer))) == "an instance of int or integer"
+
+
+def test_check_state_asks_for_one_state():
+    """An out-of-range state passed to act was told it could be 'a 1-d array of them', which
+    act then refused."""
+    from riskrl._validation import check_observations, check_state
+
+    with pytest.raises(InvalidParameterError, match=r"must be a state \(an int\) in \[0, 2\]\. "
+                                                    r"Got 7\.$"):
+        check_state(7, 3, "X.act")
+    with pytest.raises(InvalidParameterError, match=r"in \[0, 2\], or a 1-d array of them"):
+        check_observations([7], "X.q_values", n_states=3)
+    assert check_state(np.int64(2), 3, "X.act") == 2

@@ -195,8 +195,8 @@ class ICVaRRM(BaseAgent):
         policies = np.zeros((K, H, S), dtype=np.intp)
         starts = np.zeros(K, dtype=np.intp)
         t0 = time.perf_counter()
+        Q = self._plan(counts, K)
         for k in tqdm(range(K), disable=not progress, desc="ICVaRRM", leave=False):
-            Q = self._plan(counts, K)
             pi = self._greedy(Q, tie.random((H, 1, A)))
             policies[k] = pi
             if env is None:
@@ -218,13 +218,34 @@ class ICVaRRM(BaseAgent):
                 s = s_next
             returns[k] = total
             regret[k] = V_star[0, s0] - nested_policy_value(M, rho, pi)[0, s0]
+            # (planned here, not at the next episode's start: q_ always goes with counts_,
+            # so a callback that saves the agent saves the plan of the counts so far)
+            Q = self.q_ = self._plan(counts, K)
             walls[k] = time.perf_counter() - t0
             if callback is not None:
                 callback(self, k)
-        self.q_ = self._plan(counts, K)
         self.history_ = History(returns=returns, wall_time=walls, regret=regret,
                                 extra={"policy": policies, "start_state": starts})
         return self.history_
+
+    def _after_load(self) -> None:
+        """The saved Qbar and counts must be of the model passed to ``load`` (a model of
+        another size used to load, and act on it or fail later with a message about states)."""
+        M, _ = self._resolve()
+        H, S, A = M.horizon, M.n_states, M.n_actions
+        q = getattr(self, "q_", None)
+        counts = getattr(self, "counts_", None)
+        if q is None or counts is None:
+            raise InvalidParameterError("ICVaRRM.load: the saved state.npz lacks q_ or counts_.")
+        if q.shape != (H, S, A) or counts.shape[1:] != (S, A, S) or counts.shape[0] not in (1, H):
+            raise InvalidParameterError(
+                f"ICVaRRM.load: the model passed has (H, S, A) = {(H, S, A)}, but the saved "
+                f"agent was trained on one with (H, S, A) = {q.shape}; pass the model it was "
+                "trained on.")
+        if not (np.isfinite(q).all() and np.isfinite(counts).all() and (counts >= 0).all()):
+            raise InvalidParameterError(
+                "ICVaRRM.load: the saved q_ or counts_ hold NaN, infinite or negative values.")
+        self._model = M
 
     def act(self, observation: Any, step: int) -> int:
         """Greedy action of Qbar at ``step`` (0-based) in state ``observation``; ties to the
