@@ -71,9 +71,9 @@ def _user_error(tmp_path, args):
     (["run", "--algo", "kovi", "--env", "riskrl/RobotNav-v0", "--out", "{tmp}/r"],
      "Did you mean 'riskrl/RobotNavigation-v0'?"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--risk", "cvr:0.1",
-      "--out", "{tmp}/r"], "key 'risk'"),
+      "--out", "{tmp}/r"], "--risk: Unknown risk measure 'cvr:0.1'"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--episodes", "-5",
-      "--out", "{tmp}/r"], "key 'episodes' must be an int >= 1"),
+      "--out", "{tmp}/r"], "--episodes must be an int >= 1"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--env-kwargs", "{bad",
       "--out", "{tmp}/r"], "--env-kwargs: not a valid JSON object"),
     (["sweep", "{tmp}/missing.toml"], "does not exist"),
@@ -99,7 +99,16 @@ def _user_error(tmp_path, args):
     (["reproduce", "ra-pbrl-static", "--quick", "--seeds", "-1", "--out", "{tmp}/rp"],
      "'seeds' parameter of reproduce('ra-pbrl-static') must be a non-empty list"),
     (["reproduce", "ra-pbrl-static", "--quick", "--seeds", ",", "--out", "{tmp}/rp"],
-     "'seeds' parameter of reproduce('ra-pbrl-static') must be a non-empty list"),
+     "--seeds must name at least one seed, e.g. 0,1,2. Got ','."),
+    (["reproduce", "ra-pbrl-static", "--quick", "--seeds", "", "--out", "{tmp}/rp"],
+     "--seeds must name at least one seed, e.g. 0,1,2. Got ''."),  # (ran the default seeds)
+    (["run", "--algo", "icvar-rm", "--env", "riskrl/TabularMDP-v0", "--seed",
+      "9223372036854775808", "--out", "{tmp}/r"],  # (failed in the cell, results int64)
+     "--seed must be an int in [0, 2**63) or a list of them. Got 9223372036854775808"),
+    (["run", "--algo", "pbop", "--env", "riskrl/TabularMDP-v0", "--risk", "mean", "--risk",
+      "cvar:1", "--out", "{tmp}/r"],  # (two cells of the same runs)
+     "--risk lists the same measure twice: 'mean' and 'cvar:1' (Expectation() and "
+     "CVaR(alpha=1.0)) give the same value on every test distribution"),
     (["reproduce", "ra-pbrl-nested", "--quick", "--seeds", "0,0", "--out", "{tmp}/rp"],
      "must not repeat a seed"),
     (["plot", "{tmp}/nowhere", "--out", "{tmp}/afile"],

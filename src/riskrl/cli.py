@@ -76,6 +76,20 @@ def _user_errors() -> Iterator[None]:
         raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
 
 
+@contextmanager
+def _config_keys_as_flags() -> Iterator[None]:
+    """A config error about a key that ``riskrl run`` built from a flag names the flag
+    ("--eval-episodes must be ...", not "config: key 'eval_episodes' must be ...")."""
+    from riskrl.experiments.config import ConfigError
+
+    try:
+        yield
+    except ConfigError as exc:
+        text = re.sub(r"^config: key '(\w+)'",
+                      lambda m: "--" + m.group(1).replace("_", "-"), str(exc))
+        raise ConfigError(text) from None
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (kill, a batch scheduler's time limit), handled as Ctrl-C is."""
 
@@ -317,7 +331,9 @@ def run(
                "teacher_kwargs": _parse_kwargs(teacher_kwargs, "--teacher-kwargs")}
         raw = {k: v for k, v in raw.items() if v is not None}
         _check_flag_int("--workers", workers, 1)
-        frame = run_sweep(raw, out, backend="local", workers=workers, force=force, quiet=quiet)
+        with _config_keys_as_flags():
+            frame = run_sweep(raw, out, backend="local", workers=workers, force=force,
+                              quiet=quiet)
         if not quiet:
             _print_results(frame, out)
 
@@ -327,7 +343,7 @@ def sweep(
     config: Annotated[Path, Arg(help="TOML config (keys: the riskrl run flags).")],
     backend: Annotated[str, Opt("--backend", help="local (process pool) or ray.")] = "local",
     workers: Annotated[int | None, Opt("--workers", help="Parallel workers (default: "
-                                       "cores).")] = None,
+                                       "the cells to run or the cores, the fewer).")] = None,
     address: Annotated[str | None, Opt("--address", help="Ray address, e.g. auto.")] = None,
     max_retries: Annotated[int, Opt("--max-retries", help="Retries of a crashed "
                                     "worker.")] = 2,
@@ -375,7 +391,7 @@ def evaluate(
                                           "run's for the evaluation, e.g. split=test (forex "
                                           "out of sample); " + KWARGS_RULE)] = None,
 ) -> None:
-    """Return distribution of saved policies: mean, std, CVaR_0.05/0.1/0.25, min."""
+    """Return distribution of saved policies: n, mean, std, CVaR_0.05/0.1/0.25, min, max."""
     with _user_errors():
         from riskrl.experiments.evaluation import format_table
         from riskrl.experiments.report import evaluate_run
@@ -404,12 +420,15 @@ def reproduce(
 
         fn = get_reproduction(name)
         seed_list = None
-        if seeds:
+        if seeds is not None:  # ('' too: it used to run the default seeds without a word)
             try:
                 seed_list = [int(s) for s in seeds.split(",") if s.strip()]
             except ValueError:
                 raise RiskrlValueError(
                     f"--seeds must be comma-separated ints. Got {seeds!r}.") from None
+            if not seed_list:
+                raise RiskrlValueError(f"--seeds must name at least one seed, e.g. 0,1,2. Got "
+                                       f"{seeds!r}.")
         out = out if out is not None else Path("runs") / name
         _check_out(out)  # the reproduction creates it once its arguments are checked
         fn(out, quick=quick, seeds=seed_list, progress=not quiet)

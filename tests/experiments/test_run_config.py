@@ -28,7 +28,7 @@ BASE = {"algo": "icvar-rm", "env": "riskrl/TabularMDP-v0", "risk": "cvar:0.1", "
     ({"episodes": 2.5}, r"key 'episodes' must be an int >= 1"),
     ({"episodes": True}, r"key 'episodes'"),
     ({"seed": [0, 0]}, r"key 'seed' lists a value twice"),
-    ({"seed": -1}, r"key 'seed' must be an int >= 0"),
+    ({"seed": -1}, r"key 'seed' must be an int in \[0, 2\*\*63\)"),
     ({"seed": 1, "n_seeds": 3}, r"either 'seed' or 'n_seeds'"),
     ({"n_seeds": 0}, r"key 'n_seeds'"),
     ({"eval_episodes": -1}, r"key 'eval_episodes'"),
@@ -114,6 +114,42 @@ def test_equivalent_risk_strings_and_a_lone_root_seed_are_refused():
         resolve_config({**base, "root_seed": 5})
     assert resolve_config({**base, "root_seed": 0})["seed"] == [0]  # (as config.toml holds it)
     assert len(resolve_config({**base, "risk": ["cvar:0.1", "cvar:0.2"]})["risk"]) == 2
+
+
+@pytest.mark.parametrize("pair", [("mean", "cvar:1"), ("wang:0", "mean"), ("evar:1", "mean"),
+                                  ("semidev:0", "mean"), ("meanvar:0", "cvar:1.0")])
+def test_risks_of_the_same_function_are_refused(pair):
+    """'mean' and 'cvar:1' are different objects of the same measure: they made two cells of
+    identical runs (same returns, same regret)."""
+    from riskrl.experiments.config import ConfigError, resolve_config
+
+    base = {"algo": "pbop", "env": "riskrl/TabularMDP-v0"}
+    with pytest.raises(ConfigError, match=rf"same measure twice: '{pair[0]}' and '{pair[1]}' "
+                                          r"\(.+\) give the same value on every test"):
+        resolve_config({**base, "risk": list(pair)})
+
+
+def test_close_but_different_risks_are_kept():
+    """The probe tells apart measures that differ only on atoms of tiny weight (CVaR at
+    alpha = 1e-12 is not the minimum where an atom weighs 1e-15) or by 1e-7 in alpha."""
+    from riskrl.experiments.config import resolve_config
+
+    risks = ["worst", "cvar:1e-12", "cvar:0.1", "cvar:0.1000001", "var:0.1", "cvar:0.999",
+             "mean", "evar:0.1", "wang:0.5", "semidev:0.5", "power:0.5", "entropic:1",
+             "meanvar:0.5"]
+    assert resolve_config({"algo": "pbop", "env": "riskrl/TabularMDP-v0",
+                           "risk": risks})["risk"] == risks
+
+
+def test_seeds_must_fit_the_result_tables():
+    """A seed of 2**63 passed validation and failed in the cell (int64 columns), leaving an
+    empty run folder."""
+    from riskrl.experiments.config import ConfigError, resolve_config
+
+    base = {"algo": "icvar-rm", "env": "riskrl/TabularMDP-v0"}
+    assert resolve_config({**base, "seed": 2 ** 63 - 1})["seed"] == [2 ** 63 - 1]
+    with pytest.raises(ConfigError, match=r"key 'seed' must be an int in \[0, 2\*\*63\)"):
+        resolve_config({**base, "seed": [0, 2 ** 63]})
 
 
 def test_teacher_kwargs_are_part_of_the_cell_id():

@@ -107,6 +107,8 @@ class History:
         Seconds since ``learn`` started, at the end of each episode.
     regret : ndarray of shape (n_episodes,) or None
         Exact per-episode regret where the optimum is known.
+    cumulative_regret : ndarray of shape (n_episodes,) or None
+        ``np.cumsum(regret)`` (a property).
     extra : dict
         Algorithm-specific per-episode records (arrays or lists).
     """

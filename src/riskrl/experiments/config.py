@@ -67,7 +67,7 @@ CONFIG_KEYS: dict[str, tuple[str, Any]] = {
     "risk": ("a risk string such as 'cvar:0.1' (riskrl list risks) or a list of them",
              "cvar:0.1"),
     "episodes": ("an int >= 1 or a list of them", 100),
-    "seed": ("an int >= 0 or a list of them", None),
+    "seed": ("an int in [0, 2**63) or a list of them", None),
     "n_seeds": ("an int >= 1 (seeds spawned from root_seed; exclusive with seed)", None),
     "root_seed": ("an int >= 0", 0),
     "eval_episodes": ("an int >= 0 (evaluation episodes of the learned policy per cell)", 0),
@@ -82,8 +82,14 @@ class ConfigError(InvalidParameterError):
     """A run or sweep config is invalid (the message names the key)."""
 
 
-def _int(value: Any, lo: int) -> bool:
-    return isinstance(value, Integral | np.integer) and not isinstance(value, bool) and value >= lo
+def _int(value: Any, lo: int, hi: int | None = None) -> bool:
+    """An int (not a bool) in [lo, hi)."""
+    return (isinstance(value, Integral | np.integer) and not isinstance(value, bool)
+            and value >= lo and (hi is None or value < hi))
+
+
+SEED_BOUND = 2 ** 63
+"""Seeds are stored as int64 in the result tables, so they must be below 2**63."""
 
 
 def _fail(source: str, key: str, value: Any) -> ConfigError:
@@ -138,6 +144,8 @@ def _no_equivalent_risks(risks: list[str], source: str) -> None:
     from riskrl.risk import risk_measure
 
     seen: dict[Any, str] = {}
+    values: list[tuple[np.ndarray, str, Any]] = []
+    values_in, weights_in = _probe_distributions()
     for risk in risks:
         try:
             rho = risk_measure(risk)
@@ -147,6 +155,29 @@ def _no_equivalent_risks(risks: list[str], source: str) -> None:
             raise ConfigError(f"{source}: key 'risk' lists the same measure twice: "
                               f"{seen[rho]!r} and {risk!r} are both {rho!r}.")
         seen[rho] = risk
+        try:  # equal objects aside, the same function: 'mean' and 'cvar:1'
+            with np.errstate(all="ignore"):
+                v = np.asarray(rho(values_in, weights=weights_in), dtype=np.float64)
+        except Exception:  # noqa: BLE001 - a measure of one's own that cannot take the probe
+            continue
+        for other, name, other_rho in values:
+            if np.isfinite(v).all() and np.allclose(v, other, rtol=1e-13, atol=1e-13):
+                raise ConfigError(
+                    f"{source}: key 'risk' lists the same measure twice: {name!r} and {risk!r} "
+                    f"({other_rho!r} and {rho!r}) give the same value on every test "
+                    "distribution, so they would be two cells of the same runs.")
+        values.append((v, risk, rho))
+
+
+def _probe_distributions() -> tuple[np.ndarray, np.ndarray]:
+    """Weighted distributions that tell measures apart: 8 atoms, weights from a sparse
+    Dirichlet and some tiny (1e-15: CVaR at a tiny alpha is not the minimum there)."""
+    rng = np.random.default_rng(20261215)
+    values = rng.normal(size=(48, 8))
+    weights = rng.dirichlet(np.full(8, 0.3), size=48)
+    weights[:8, 0] = 1e-15
+    weights /= weights.sum(axis=1, keepdims=True)
+    return values, weights
 
 
 def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any]:
@@ -214,7 +245,7 @@ def resolve_config(raw: dict[str, Any], source: str = "config") -> dict[str, Any
                               "leave 'root_seed' out.")
         seeds = cfg["seed"] if cfg["seed"] is not None else 0
         out["seed"] = [int(s) for s in _axis({"seed": seeds}, "seed", source,
-                                             lambda v: _int(v, 0))]
+                                             lambda v: _int(v, 0, SEED_BOUND))]
     if not _int(cfg["eval_episodes"], 0):
         raise _fail(source, "eval_episodes", cfg["eval_episodes"])
     out["eval_episodes"] = int(cfg["eval_episodes"])
