@@ -245,3 +245,31 @@ def test_plan_act_refuses_a_nan_accumulated_reward():
         plan.act(0, 1, float("nan"))
     with pytest.raises(InvalidParameterError, match=r"finite"):
         plan.act(0, 1, [(0, 0, float("nan"))])
+
+
+def _rare_disaster(eps):
+    """a0 at step 0: +0.5, then +1 with probability 1 - eps or -10 with eps; a1: 0, then +1."""
+    P = np.zeros((2, 3, 2, 3))
+    P[0, 0, 0] = [0, 1 - eps, eps]
+    P[0, 0, 1] = [0, 1, 0]
+    P[:, 1:, :, 1] = 1
+    P[1, 0, :, 0] = 1
+    R = np.zeros((2, 3, 2))
+    R[0, 0, 0], R[1, 1, :], R[1, 2, :] = 0.5, 1.0, -10.0
+    return TabularModel(P, R)
+
+
+def _rare_disaster_value(eps, alpha):
+    """By hand: a1 returns 1 surely; a0 returns 1.5 w.p. 1 - eps and -9.5 w.p. eps."""
+    a0 = -9.5 if eps >= alpha else (eps * -9.5 + (alpha - eps) * 1.5) / alpha
+    return max(1.0, a0)
+
+
+@pytest.mark.parametrize("alpha", [1e-6, 1e-8, 1e-10, 1e-12])
+@pytest.mark.parametrize("ratio", [0.05, 0.9, 1.1, 50.0])
+def test_tiny_alpha_against_the_hand_value(alpha, ratio):
+    """The shortfall ties used TIE_TOL * scale, which the value divides by alpha: at alpha =
+    1e-12 the plan took the risky action and reported -1049 (returns lie in [-9.5, 1.5])."""
+    eps = ratio * alpha
+    plan = static_cvar_plan(_rare_disaster(eps), alpha)
+    assert plan.value == pytest.approx(_rare_disaster_value(eps, alpha), abs=1e-6)

@@ -449,3 +449,21 @@ def test_tree_lookup_of_a_statistic_beyond_the_last_key():
     np.testing.assert_array_equal(tree.lookup(1, [[0, 0, 0, 0]]), [-1])
     np.testing.assert_array_equal(tree.lookup(1, [[0, 0, 0, 1], [0, 0, 0, 2], [1, 0, 0, 0]]),
                                   [3, -1, 0])
+
+
+@pytest.mark.parametrize("alpha", [1e-8, 1e-10, 1e-12])
+def test_static_trajectory_plan_at_tiny_alpha(alpha):
+    """Shortfall ties of TIE_TOL moved F = b - G / alpha by up to TIE_TOL / alpha: 0.4 instead
+    of 1.0 (10.5 off) at alpha = 1e-12 on the rare-disaster model of test_static."""
+    from riskrl.preferences import visit_count_embedding
+
+    try:
+        from .test_static import _rare_disaster, _rare_disaster_value
+    except ImportError:  # tests/planning is not a package
+        from test_static import _rare_disaster, _rare_disaster_value
+    for ratio in (0.05, 0.9, 2.0):
+        eps = ratio * alpha
+        m = _rare_disaster(eps)
+        plan = static_trajectory_plan(m, m.R.reshape(-1), visit_count_embedding(m, per_step=True),
+                                      alpha)
+        assert plan.value == pytest.approx(_rare_disaster_value(eps, alpha), abs=1e-6)

@@ -64,11 +64,12 @@ def _static_leaf_plan(tree: Any, P: np.ndarray, mu: np.ndarray, rewards: np.ndar
     cands = np.unique(rewards)
 
     def F(b: np.ndarray) -> np.ndarray:
-        return b - solve_shortfall(tree, P, mu, rewards, b, radius, sense) / alpha
+        return b - solve_shortfall(tree, P, mu, rewards, b, radius, sense,
+                                   alpha=alpha) / alpha
 
     _, b, _ = maximize_budget(F, cands, alpha)
     _, acts = solve_shortfall(tree, P, mu, rewards, np.array([b]), radius, sense,
-                              return_actions=True)
+                              return_actions=True, alpha=alpha)
     return HistoryPolicy(tree, [a[0] for a in acts])
 
 
@@ -171,12 +172,13 @@ class PairSearch:
             _, acts = solve_nested(tree, P_m, mu, R, alpha)
         elif tree.size <= EXACT_STATIC_NODES:
             b = R.ravel()
-            G = solve_shortfall(tree, P_m, mu, np.repeat(R, n_H, axis=0), b)
+            G = solve_shortfall(tree, P_m, mu, np.repeat(R, n_H, axis=0), b, alpha=alpha)
             F = (b - G / alpha).reshape(n_w, n_H)
             top = F.max(axis=1, keepdims=True)
             near = F >= top - 1e-12 * np.maximum(1.0, np.abs(top))
             b_star = np.where(near, R, np.inf).min(axis=1)
-            _, acts = solve_shortfall(tree, P_m, mu, R, b_star, return_actions=True)
+            _, acts = solve_shortfall(tree, P_m, mu, R, b_star, return_actions=True,
+                                      alpha=alpha)
         else:
             _, mean_acts = solve_nested(tree, P_m, mu, R, 1.0)
             kernels = [np.broadcast_to(P_m[h], (tree.n_nodes(h),) + P_m[h].shape)

@@ -32,6 +32,7 @@ from riskrl.planning._traj_tree import (
     greedy_actions,
     risk_backup,
 )
+from riskrl.planning.nested import TIE_TOL
 
 __all__ = ["solve_nested", "eval_nested", "eval_nested_models", "solve_shortfall",
            "eval_shortfall", "maximize_budget", "leaf_distribution", "leaf_distribution_models",
@@ -181,8 +182,13 @@ def _chunks(n_b: int, per_budget: int) -> int:
 
 def solve_shortfall(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, leaf_rewards: np.ndarray,
                     budgets: np.ndarray, radius: np.ndarray | None = None, sense: int = 0,
-                    return_actions: bool = False, kernels: list | None = None):
+                    return_actions: bool = False, kernels: list | None = None,
+                    alpha: float = 1.0):
     """G(b) = min over history policies (and the L1 extreme) of E[(b - r)^+], for each b.
+
+    Shortfalls within ``TIE_TOL * alpha`` (relative, absolute below 1) tie: callers divide G
+    by ``alpha`` (F(b) = b - G(b) / alpha), so a tie tolerance of TIE_TOL would move F by up
+    to TIE_TOL / alpha (10.5 below the optimum at alpha = 1e-12).
 
     ``sense=+1`` is optimism for the value: the least expected shortfall over the ball.
     ``kernels`` (per-node next-state distributions, as :func:`solve_nested` returns them)
@@ -213,7 +219,7 @@ def solve_shortfall(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, leaf_rewar
                 E = np.einsum("bnsak,sak->bnsa", C[:, tree.child[h]], P[h])
             else:
                 E = full_level_backup(C, tree.child[h], P[h], None, radius[h], sense, cost=True)
-            a = greedy_actions(E, maximize=False)
+            a = greedy_actions(E, maximize=False, tol=TIE_TOL * alpha)
             C = np.take_along_axis(E, a[..., None], axis=-1)[..., 0]
             actions[h] = a
         Gs.append(C[:, 0, :] @ mu)
@@ -419,7 +425,7 @@ def alternating_budget(tree: HistoryTree, mu: np.ndarray, rewards: np.ndarray, a
         b = float(start_budget)
     for _ in range(max_iter):
         _, acts = solve_shortfall(tree, None, mu, rewards, np.array([b]), return_actions=True,
-                                  kernels=kernels)
+                                  kernels=kernels, alpha=alpha)
         acts = [a[0] for a in acts]
         v, b_new = cvar(acts)
         if v > best_v + 1e-12:

@@ -270,12 +270,13 @@ def expected_cost(costs: np.ndarray, p: np.ndarray, radius: Any = None,
     return np.einsum("...i,...i->...", c_s, q)
 
 
-def greedy_actions(Q: np.ndarray, maximize: bool = True) -> np.ndarray:
+def greedy_actions(Q: np.ndarray, maximize: bool = True, tol: float | None = None) -> np.ndarray:
     """Best action along the last axis (:func:`riskrl.planning.nested.greedy`: ties within
-    TIE_TOL * max(1, |best|) to the lowest index); the least one if not ``maximize``."""
-    from riskrl.planning.nested import greedy
+    ``tol * max(1, |best|)``, TIE_TOL by default, to the lowest index); the least one if not
+    ``maximize``."""
+    from riskrl.planning.nested import TIE_TOL, greedy
 
-    return greedy(Q if maximize else -Q)
+    return greedy(Q if maximize else -Q, tol=TIE_TOL if tol is None else tol)
 
 
 # ------------------------------------------------------------------- a policy's sub-DAG

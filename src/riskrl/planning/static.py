@@ -45,7 +45,7 @@ import numpy as np
 from riskrl._validation import Interval, validate_parameter
 from riskrl.envs.tabular import TabularModel, as_tabular_model
 from riskrl.errors import InvalidParameterError, InvalidParameterTypeError
-from riskrl.planning.nested import check_markov_policy, greedy, return_scale
+from riskrl.planning.nested import TIE_TOL, check_markov_policy, greedy, return_scale
 
 __all__ = ["static_cvar_plan", "static_policy_distribution", "StaticCVaRPlan", "MERGE_TOL"]
 
@@ -283,9 +283,12 @@ def _attainable_levels(model: TabularModel, reach: list[np.ndarray],
 
 
 def _budget_policy(model: TabularModel, budget: float, levels: list[np.ndarray],
-                   reach: list[np.ndarray]) -> tuple[float, list[np.ndarray]]:
+                   reach: list[np.ndarray], alpha: float = 1.0) -> tuple[float, list[np.ndarray]]:
     """min_pi E[(b - G)^+] and its policy at one budget, by backward induction over
-    (h, s, accumulated level); unreachable states are skipped (their rows stay 0)."""
+    (h, s, accumulated level); unreachable states are skipped (their rows stay 0). Shortfalls
+    within ``TIE_TOL * alpha * scale`` tie: the value b - shortfall / alpha divides their
+    difference by alpha (a tolerance of TIE_TOL * scale chose a policy 525 below the optimum
+    at alpha = 1e-12)."""
     H, S = model.horizon, model.n_states
     scale = return_scale(model)
     best_last = model.R[H - 1].max(axis=-1)
@@ -301,7 +304,7 @@ def _budget_policy(model: TabularModel, budget: float, levels: list[np.ndarray],
         for s in np.flatnonzero(reach[h]):
             idx = _nearest(levels[h + 1], levels[h][None, :] + model.R[h, s][:, None])  # (A, n)
             Q = np.einsum("at,tai->ai", model.P[h, s], W[:, idx])  # (A, n_h)
-            act[s] = greedy(-Q.T, scale=scale)  # ties: lowest index
+            act[s] = greedy(-Q.T, tol=TIE_TOL * alpha, scale=scale)  # ties: lowest index
             new[s] = Q[act[s], np.arange(Q.shape[1])]
         W, actions[h] = new, act
     return float(W[:, 0] @ model.initial_distribution), actions  # levels[0] == [0]
@@ -313,16 +316,17 @@ def _pl_eval(x: np.ndarray, y: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.interp(u, x, y) + np.maximum(u - x[-1], 0.0)
 
 
-def _simplify(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop interior points where the slope does not change."""
+def _simplify(x: np.ndarray, y: np.ndarray, slope_tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Drop interior points where the slope changes by ``slope_tol`` at most."""
     if len(x) < 3:
         return x, y
     slope = np.diff(y) / np.diff(x)
-    keep = np.concatenate([[True], np.abs(np.diff(slope)) > 1e-12, [True]])
+    keep = np.concatenate([[True], np.abs(np.diff(slope)) > slope_tol, [True]])
     return x[keep], y[keep]
 
 
-def _shortfall_functions(model: TabularModel, tol: float) -> dict[int, tuple]:
+def _shortfall_functions(model: TabularModel, tol: float,
+                         slope_tol: float = 1e-12) -> dict[int, tuple]:
     """``w_0(s, u) = min_pi E[(u - G)^+ | s_0 = s]`` for every start state, as exact
     piecewise-linear functions of the budget u (kinks only), by backward recursion::
 
@@ -331,7 +335,10 @@ def _shortfall_functions(model: TabularModel, tol: float) -> dict[int, tuple]:
 
     A mixture of piecewise-linear functions has the union of their kinks; the minimum over
     actions adds the crossing points, found exactly on each linear piece. One pass gives the
-    objective at every budget at once (instead of one DP per budget).
+    objective at every budget at once (instead of one DP per budget). A kink whose slope
+    changes by ``slope_tol`` at most (a probability: the static plan passes
+    ``min(1e-12, 1e-10 alpha)``, since dropping it moves the value by up to slope_tol * range
+    / (4 alpha)) is dropped.
     """
     H, A = model.horizon, model.n_actions
     reach = _reachable(model)
@@ -357,7 +364,7 @@ def _shortfall_functions(model: TabularModel, tol: float) -> dict[int, tuple]:
                 X2 = _unique_tol(np.concatenate([X, *cross]), tol)
                 Q = np.stack([np.interp(X2, X, q) for q in Q])
                 X = X2
-            new[s] = _simplify(X, Q.min(axis=0))
+            new[s] = _simplify(X, Q.min(axis=0), slope_tol)
         w = new
     return w
 
@@ -389,14 +396,14 @@ def static_cvar_plan(model: TabularModel, alpha: float) -> StaticCVaRPlan:
     reach = _reachable(model)
     levels = _attainable_levels(model, reach, tol)
     # every budget at once: f(b) = b - E_{s0}[w_0(s0, b)] / alpha at each attainable total
-    w0 = _shortfall_functions(model, tol)
+    w0 = _shortfall_functions(model, tol, min(1e-12, 1e-10 * alpha))
     candidates = levels[-1]
     shortfall = sum(model.initial_distribution[s] * _pl_eval(*w0[s], candidates) for s in w0)
     f = candidates - shortfall / alpha
     best_value = float(f.max())
     # among (near-)maximisers keep the smallest budget: the alpha-quantile of the optimum
     best_budget = float(candidates[f >= best_value - tol].min())
-    objective, actions = _budget_policy(model, best_budget, levels, reach)
+    objective, actions = _budget_policy(model, best_budget, levels, reach, alpha)
     value = best_budget - objective / alpha
     return StaticCVaRPlan(value=value, budget=best_budget, alpha=alpha,
                           levels=tuple(levels[:-1]), actions=tuple(actions), tol=tol)

@@ -355,7 +355,8 @@ def _static_plan(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, w: np.ndarray
     cands = np.unique(rewards)
 
     def F(b: np.ndarray) -> np.ndarray:
-        return b - solve_shortfall(tree, P, mu, rewards, b, radius, sense) / alpha
+        return b - solve_shortfall(tree, P, mu, rewards, b, radius, sense,
+                                   alpha=alpha) / alpha
 
     if start_budget is None and (radius is None or sense == 0):
         # Warm start: a local search alternating budget and policy from the mean optimum
@@ -373,7 +374,7 @@ def _static_plan(tree: HistoryTree, P: np.ndarray, mu: np.ndarray, w: np.ndarray
         start = np.arange(max(0, i - 2), min(cands.size, i + 3))
     value, b, n_eval = maximize_budget(F, cands, alpha, max_rounds=max_rounds, start=start)
     _, actions = solve_shortfall(tree, P, mu, rewards, np.array([b]), radius, sense,
-                                 return_actions=True)
+                                 return_actions=True, alpha=alpha)
     return TrajectoryPlan(value, HistoryPolicy(tree, [a[0] for a in actions]), "static", alpha,
                           b, n_eval)
 
