@@ -57,3 +57,24 @@ def test_kovi_needs_horizon_and_bounds():
 
 def test_kovi_check_agent():
     check_agent(lambda env, seed: KOVI(env, length_scale=0.3, seed=seed), SyntheticMDP(horizon=4))
+
+
+@pytest.mark.parametrize("lam", [1e-12, 1e-15, 1e-17])
+def test_a_lam_too_small_for_repeated_states_is_refused(lam):
+    """One state visited 50 times: with lam = 1e-15 Q came out NaN (the answer is 0.3), with
+    1e-17 a ZeroDivisionError, with 1e-12 Q off by up to 1e-2 on random_mdp, silently."""
+    import warnings
+
+    from riskrl.envs.tabular import TabularModel
+
+    model = TabularModel(np.ones((1, 1, 1)), np.full((1, 1), 0.3), horizon=1)
+    env = gymnasium.make("riskrl/TabularMDP-v0", model=model)
+    with pytest.raises(InvalidParameterError, match=r"'lam' parameter \(the kernel ridge "
+                                                    r"regulariser\) is too small for this data: "
+                                                    rf"lam = {lam!r}, and at center 2"):
+        KOVI(env, kernel="onehot", lam=lam, beta=0.0).learn(50)
+    agent = KOVI(env, kernel="onehot", lam=1e-8, beta=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (nor a saturation warning: the range has width 0)
+        agent.learn(50)
+    assert agent.q_values([0], 0)[0, 0] == pytest.approx(0.3, abs=1e-12)

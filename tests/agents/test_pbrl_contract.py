@@ -194,3 +194,24 @@ def test_transition_radii_are_weissman_capped_at_the_simplex_diameter():
     assert r[0, 0, 0] == 2.0 and np.sqrt(2 * S * log_term / 1) > 2  # 1 visit: capped
     assert r[0, 1, 1] == 2.0  # unvisited
     assert r.max() <= 2.0
+
+
+@pytest.mark.parametrize("kwargs", [{"reg": 1e-300}, {"temperature": 1e-12},
+                                    {"temperature": 1e-300},
+                                    {"link": "linear", "temperature": 1e-12}])
+@pytest.mark.parametrize("learner", ["RAPbRL", "PbOP", "ICVaRRLHF"])
+def test_a_singular_preference_fit_names_reg_and_temperature(learner, kwargs):
+    """reg = 1e-300 or a tiny temperature raised numpy's raw LinAlgError ('Singular matrix',
+    'Eigenvalues did not converge'), or ran on infinities with overflow warnings."""
+    import riskrl.agents as agents
+    from riskrl.errors import InvalidParameterError
+
+    model = random_mdp(2, 2, 2, rng=1)
+    emb = visit_count_embedding(model)
+    teacher = BradleyTerryTeacher(np.linspace(-1, 1, emb.dim), emb, rng=0)
+    with pytest.raises(InvalidParameterError, match=r"least-squares system is singular: the "
+                                                    r"'reg' parameter \(.+\) is too small .+ "
+                                                    r"\(temperature="):
+        getattr(agents, learner)(model, **kwargs).learn(6, teacher)
+    history = getattr(agents, learner)(model, temperature=1e-7).learn(6, teacher)
+    assert np.isfinite(history.returns).all()

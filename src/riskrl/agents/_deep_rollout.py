@@ -71,9 +71,12 @@ def _info(infos: dict[str, Any], key: str, n: int) -> np.ndarray:
 
 
 def rollout(venv: Any, params: np.ndarray, seeds: Sequence[int], horizon: int,
-            normalizer: ObsNormalizer, hidden: Sequence[int]) -> RolloutBatch:
+            normalizer: ObsNormalizer, hidden: Sequence[int],
+            action_dtype: Any = None) -> RolloutBatch:
     """Run one trajectory per row of ``params`` (reset with the matching seed), ``horizon``
-    steps at most; rounds of ``venv.num_envs`` (the last round padded, padding discarded)."""
+    steps at most; rounds of ``venv.num_envs`` (the last round padded, padding discarded).
+    ``action_dtype``: the actions are cast to it before each step (float32: what
+    ``DeepPbRL.act`` returns); None keeps the policy's float64."""
     n_envs = venv.num_envs
     obs_dim = venv.single_observation_space.shape[0]
     act_dim = venv.single_action_space.shape[0]
@@ -95,10 +98,12 @@ def rollout(venv: Any, params: np.ndarray, seeds: Sequence[int], horizon: int,
             o_cnt += float(live.sum())
             actions = policy_forward(params[idx], normalizer.normalize(obs), obs_dim, act_dim,
                                      hidden)
+            if action_dtype is not None:
+                actions = actions.astype(action_dtype)
             obs, reward, terminated, truncated, infos = venv.step(actions)
             v = _info(infos, "x_velocity", n_envs)
             e = _info(infos, "risk_event", n_envs)
-            a2 = (actions**2).sum(axis=1)
+            a2 = (np.asarray(actions, dtype=np.float64) ** 2).sum(axis=1)
             acc += alive[:, None] * np.stack([v, a2, e, e * v, v * v], axis=1)
             r_acc += alive * np.asarray(reward, dtype=np.float64)
             e_acc += alive * e

@@ -781,7 +781,8 @@ class KernelOVI(BaseAgent):
             for h in range(H):
                 # (the env's own observation: no input checks in the training loop)
                 q = self._q_matrix(h, self._scale(np.asarray(obs)[None]))[:, 0]
-                saturated[t] += q.min() >= self.clip_[1, h]
+                # (a clip range of width 0 pins every Q at its bound: no bonus to blame)
+                saturated[t] += q.min() >= self.clip_[1, h] > self.clip_[0, h]
                 a = int(self._greedy(q, prio[h]))
                 nobs, r, term, trunc, _ = env.step(a)
                 self._check_rewards(r, "step")
@@ -814,8 +815,8 @@ class KernelOVI(BaseAgent):
         """Warn when, over the last half of a run of 10 episodes or more, most greedy decisions
         had every action's Q at its upper clip bound: the bonus then dwarfs the rewards, the
         actions tie and the tie-breaking picks them, whatever the data and the risk measure."""
-        if len(saturated) < 10:
-            return
+        if len(saturated) < 10 or not float(getattr(self, "beta", 1.0)) > 0:
+            return  # (beta = 0: no bonus, so the bound is the data's own)
         late = float(saturated[len(saturated) // 2:].mean())
         if late < 0.5:
             return

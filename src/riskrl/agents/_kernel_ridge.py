@@ -45,6 +45,7 @@ import numpy as np
 from scipy.linalg.lapack import dtrtri, dtrtrs
 
 from riskrl.agents._blas import trmm_right_transposed, trmv_lower
+from riskrl.errors import InvalidParameterError
 
 __all__ = ["ExactGroup", "NystromGroup", "Update", "quad_terms"]
 
@@ -158,6 +159,17 @@ class ExactGroup:
         ``s(z') -= c(z', z)^2 / (c(z, z) + lam)`` of Gaussian-process regression.
         """
         w, schur = self.chol.border(kvec, kself + self.lam)
+        # In exact arithmetic schur >= lam; computed, it carries an error of about 1e-16 (the
+        # cancellation in kself + lam - ||l||^2). Below 1e-9 of kself + lam (a repeated state
+        # with a tiny lam) the factor has lost most of its digits: Q came out NaN, or off by
+        # 1e-2, or -1 / schur divided by zero.
+        if not schur > 1e-9 * (kself + self.lam):
+            raise InvalidParameterError(
+                f"The 'lam' parameter (the kernel ridge regulariser) is too small for this "
+                f"data: lam = {self.lam!r}, and at center {self.n_centers + 1} (a state close "
+                f"to or equal to earlier ones) the system K + lam I lost its precision "
+                f"(pivot {schur:.3g}, below 1e-9 of k(z, z) + lam). Use lam >= 1e-8 or the "
+                "default (None: 1 + 1/T).")
         self.n_centers += 1
         v = np.append(-w, 1.0)
         return True, [(v, -1.0 / schur)]

@@ -104,10 +104,17 @@ class RewardConfidence:
         self.beta = float(scale * np.sqrt(max(beta_r, 1e-12)))
 
     def add(self, z: np.ndarray, o: np.ndarray) -> None:
-        z = np.atleast_2d(z) / self.temperature
+        with np.errstate(over="ignore"):
+            z = np.atleast_2d(z) / self.temperature
+        if not np.isfinite(z).all():
+            raise InvalidParameterError(
+                f"The 'temperature' parameter ({self.temperature!r}) is too small: the "
+                "preference features divided by it are no longer finite numbers. Use a "
+                "temperature of 1e-6 or more (the default is 1.0).")
         self.Z = np.concatenate([self.Z, z])
         self.o = np.concatenate([self.o, np.atleast_1d(o).astype(np.float64)])
-        self.V = self.V + z.T @ z
+        with np.errstate(over="ignore"):  # (an overflow makes V non-finite: _solve says so)
+            self.V = self.V + z.T @ z
 
     def fit(self, n_iter: int = 8) -> np.ndarray:
         """Regularised least squares of sigma(<w, z>) on o (Gauss-Newton, warm-started).
@@ -122,8 +129,8 @@ class RewardConfidence:
             self.w_hat = np.zeros(self.dim)
             return self.w_hat
         if self.link == "linear":  # sigma(x) = (1 + x) / 2: ordinary ridge on 2 o - 1
-            self.w_hat = np.linalg.solve(Z.T @ Z + 4.0 * lam * np.eye(self.dim),
-                                         Z.T @ (2.0 * o - 1.0))
+            self.w_hat = self._solve(Z.T @ Z + 4.0 * lam * np.eye(self.dim),
+                                     Z.T @ (2.0 * o - 1.0))
             return self.w_hat
         w = self.w_hat.copy()
         eps = 1e-6
@@ -133,7 +140,7 @@ class RewardConfidence:
             slope = (self.sigma(x + eps) - self.sigma(x - eps)) / (2 * eps)
             J = Z * slope[:, None]
             grad = J.T @ (p - o) + lam * w
-            step = np.linalg.solve(J.T @ J + lam * np.eye(self.dim), grad)
+            step = self._solve(J.T @ J + lam * np.eye(self.dim), grad)
             w = w - step
             if np.max(np.abs(step)) < 1e-9:
                 break
@@ -141,7 +148,23 @@ class RewardConfidence:
         return w
 
     def v_inv(self) -> np.ndarray:
-        return np.linalg.inv(self.V)
+        return self._solve(self.V, np.eye(self.dim))
+
+    def _solve(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``A^-1 b``, or an error naming ``reg`` and ``temperature`` where A is singular in
+        floating point (reg = 1e-300, or a tiny temperature: numpy's raw LinAlgError)."""
+        try:
+            with np.errstate(all="ignore"):
+                x = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            x = None
+        if x is None or not np.isfinite(x).all():
+            raise InvalidParameterError(
+                f"The preference model's least-squares system is singular: the 'reg' "
+                f"parameter ({self.reg!r}) is too small for the features scaled by "
+                f"1 / temperature (temperature={self.temperature!r}). Use a larger reg (the "
+                "default is 1.0) or temperature.")
+        return x
 
     def norms(self, features: np.ndarray) -> np.ndarray:
         """||phi||_{V^{-1}} of each row of ``features`` (n, dim)."""
@@ -283,7 +306,9 @@ class PbRLBase(BaseAgent):
         return v_star - self._true_value(pi1), v_star - self._true_value(pi2)
 
     def learn(self, n_episodes: int, teacher: Any, progress: bool = False) -> History:
-        """Run ``n_episodes`` episodes of two trajectories and one preference each.
+        """Run ``n_episodes`` episodes of two trajectories and one preference each, from
+        scratch (an earlier ``learn`` or ``load`` is replaced: the confidence radii depend on
+        K, so a run cannot be continued; ``save``/``load`` keep the estimates for acting).
 
         Parameters
         ----------

@@ -74,7 +74,14 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 
-from riskrl._validation import InstanceOf, Interval, NoneOk, StrOptions, check_observations
+from riskrl._validation import (
+    InstanceOf,
+    Interval,
+    NoneOk,
+    StrOptions,
+    check_observations,
+    check_step,
+)
 from riskrl.agents._base import BaseAgent, History, check_learn_options
 from riskrl.agents._deep_policy import (
     ObsNormalizer,
@@ -304,8 +311,8 @@ class DeepPbRL(BaseAgent):
                 "least 2 trajectories in the alpha-tail (ceil(alpha * n_trajectories) >= 2; "
                 "with one, Tamar's weights R - VaR are all zero). Got "
                 f"alpha={self.alpha!r}, n_trajectories={self.n_trajectories!r}: use "
-                f"n_trajectories >= {int(np.ceil(2 / self.alpha))} (the pathwise estimator "
-                "works with a single tail pair)."
+                f"n_trajectories >= {_fewest_for_two_tail(float(self.alpha))} (the pathwise "
+                "estimator works with a single tail pair)."
             )
         from riskrl.envs import ENV_IDS
 
@@ -353,7 +360,16 @@ class DeepPbRL(BaseAgent):
 
     def _dims(self) -> tuple[int, int]:
         env_id, kwargs = self._env_spec()
-        env = gymnasium.make(env_id, disable_env_checker=True, **kwargs)
+        try:
+            env = gymnasium.make(env_id, disable_env_checker=True, **kwargs)
+        except gymnasium.error.Error as exc:  # NameNotFound, VersionNotFound, ...
+            from riskrl.errors import did_you_mean
+
+            raise InvalidParameterError(
+                f"The 'env_id' parameter of DeepPbRL must be a registered Gymnasium id (e.g. "
+                f"'riskrl/RiskyHalfCheetah-v0') or an env made by gymnasium.make. Got "
+                f"{env_id!r}: {exc}{did_you_mean(str(env_id), list(gymnasium.registry))}"
+            ) from None
         try:
             obs, act = env.observation_space, env.action_space
             if not (isinstance(act, gymnasium.spaces.Box) and len(obs.shape) == 1):
@@ -582,9 +598,12 @@ class DeepPbRL(BaseAgent):
             )
 
     def act(self, observation: Any, step: int = 0) -> np.ndarray:
-        """The deterministic mean policy ``clip(f_mu(normalise(observation)), -1, 1)``."""
+        """The deterministic mean policy ``clip(f_mu(normalise(observation)), -1, 1)``, as
+        float32 (the action space's dtype); ``step`` (in ``[0, horizon)``) does not change it:
+        the policy is stationary."""
         self._check_learned()
         self._check_structure("act")
+        check_step(step, int(self.horizon), "DeepPbRL.act")
         obs = check_observations(observation, "DeepPbRL.act", shape=(len(self.obs_mean_),),
                                  batch=False)
         z = self._normalizer().normalize(obs)
@@ -660,8 +679,9 @@ class DeepPbRL(BaseAgent):
         try:
             self._check_structure("evaluate", env_dims=_vector_dims(venv))
             params = np.broadcast_to(self.policy_mean_, (int(n_episodes), self.policy_mean_.size))
+            # (float32 actions, as act gives them: the policy deployed, bit for bit)
             batch = rollout(venv, np.ascontiguousarray(params), seeds, int(self.horizon),
-                            self._normalizer(), self.policy_hidden)
+                            self._normalizer(), self.policy_hidden, action_dtype=np.float32)
         finally:
             venv.close()
         return {"return": batch.true_return, "events": batch.n_events,
@@ -710,6 +730,15 @@ class DeepPbRL(BaseAgent):
         self.reward_model_ = build_reward_model(self.pref_x1_.shape[1], self.reward_hidden,
                                                 self._rng(0, 1))
         load_reward_state(self.reward_model_, state)
+
+
+def _fewest_for_two_tail(alpha: float) -> int:
+    """The fewest (even) trajectories with ceil(alpha * n) >= 2 in the alpha-tail."""
+    n = int(np.floor(1.0 / alpha))
+    n += n % 2
+    while np.ceil(alpha * n - 1e-12) < 2:
+        n += 2
+    return max(n, 2)
 
 
 def _vector_dims(venv: Any) -> tuple[int, int]:

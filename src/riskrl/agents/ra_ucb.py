@@ -156,7 +156,8 @@ class RAUCB(KernelOVI):
     -----
     - ``learn`` starts from scratch (T = ``n_episodes`` also sets the default lam); after the
       last episode the estimate is updated once more, so ``act``/``q_values`` use all T
-      episodes. ``save``/``load`` keep that estimate (what ``act`` needs), not the samples.
+      episodes. ``save``/``load`` keep that estimate (what ``act`` needs), not the samples
+      or ``history_``.
     - Q_h is clipped to the range of the return of the H - h remaining steps (0-based h):
       the issue's ``[(H-h) r_min, (H-h) r_max]`` when the env declares
       ``can_terminate = False`` (TabularMDP, ForexTrading), else
