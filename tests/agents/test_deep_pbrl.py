@@ -365,7 +365,7 @@ def test_accepts_an_env_instance_from_the_experiment_runner():
         ({"alpha": 0.0}, r"'alpha' .* a float in \(0, 1\]. Got 0.0"),
         ({"n_trajectories": 3}, r"'n_trajectories' .* must be even"),
         ({"alpha": 0.1, "cvar_estimator": "likelihood_ratio"},
-         r"at least 2 trajectories in the alpha-tail .* n_trajectories >= 20"),
+         r"at least 2 trajectories in the alpha-tail .* n_trajectories >= 12 "),
         ({"env_kwargs": {"horizon": 7}}, r"'env_kwargs' .* sets horizon=7, but the agent's own "
                                          r"'horizon' is 20"),
         ({"policy_hidden": (0,)}, r"'policy_hidden' .* tuple of positive ints"),
@@ -657,3 +657,63 @@ def test_a_users_own_env_horizon_and_velocity_are_checked(tmp_path):
     finally:
         for name in ("riskrl_test/Line-v0", "riskrl_test/NoVel-v0"):
             gymnasium.registry.pop(name, None)
+
+
+def test_reward_loss_after_a_rollback_is_the_kept_models():
+    """After a rollback reward_loss described the discarded fit (0.0022 against the kept
+    model's 0.029 in the audit's case)."""
+    from riskrl.agents._deep_torch import preference_loss
+
+    agent = DeepPbRL(seed=0, rollback=True, confidence_radius=1e-12, **TINY)
+    history = agent.learn(3)
+    assert history.extra["rolled_back"][-1] == 1.0
+    kept = preference_loss(agent.reward_model_, agent.pref_x1_, agent.pref_x2_,
+                           agent.pref_labels_)
+    z = agent.reward(np.zeros((1, 5)))  # (a finite reward model)
+    assert np.isfinite(z).all()
+    # an independent re-derivation of the Bradley-Terry loss in numpy
+    d = predict(agent.reward_model_, agent.pref_x1_) - predict(agent.reward_model_, agent.pref_x2_)
+    want = np.logaddexp(0.0, -(2.0 * agent.pref_labels_ - 1.0) * d).mean()
+    assert history.extra["reward_loss"][-1] == pytest.approx(want, rel=1e-12) == kept
+
+
+def test_evaluate_runs_the_policy_act_returns():
+    """evaluate stepped the policy's float64 actions, act returns float32: their returns
+    differed by up to 1.2e-2 after a few steps."""
+    import gymnasium
+
+    agent = DeepPbRL(seed=0, **TINY)
+    agent.learn(2)
+    got = agent.evaluate(3, seed=7)["return"]
+    seeds = np.random.SeedSequence(7).generate_state(3)
+    env = gymnasium.make("riskrl/RiskyHalfCheetah-v0", horizon=TINY["horizon"])
+    for i, s in enumerate(seeds):
+        obs, _ = env.reset(seed=int(s))
+        total = 0.0
+        for step in range(TINY["horizon"]):
+            obs, r, term, trunc, _ = env.step(agent.act(obs, step))
+            total += r
+            if term or trunc:
+                break
+        assert got[i] == total
+    with pytest.raises(InvalidParameterError, match=r"'step' .* DeepPbRL.act"):
+        agent.act(obs, -1)
+
+
+def test_unknown_env_id_and_the_likelihood_ratio_hint():
+    with pytest.raises(InvalidParameterError, match=r"'env_id' parameter of DeepPbRL must be a "
+                                                    r"registered Gymnasium id .* Got "
+                                                    r"'riskrl/Nope-v0'"):
+        DeepPbRL(env_id="riskrl/Nope-v0", **TINY).learn(1)
+    # ceil(0.3 n) >= 2 first holds for n = 4 (the hint said ceil(2 / 0.3) = 7, which is odd
+    # and refused)
+    with pytest.raises(InvalidParameterError, match=r"use n_trajectories >= 4 "):
+        DeepPbRL(**{**TINY, "alpha": 0.3, "n_trajectories": 2,
+                    "cvar_estimator": "likelihood_ratio"}).learn(1)
+    DeepPbRL(**{**TINY, "alpha": 0.3, "n_trajectories": 4,
+                "cvar_estimator": "likelihood_ratio"})._validate_params()
+    from riskrl.agents.deep_pbrl import _fewest_for_two_tail
+
+    for alpha in (1.0, 0.5, 0.3, 0.25, 0.1, 0.07, 1e-3):  # against a direct search
+        want = next(n for n in range(2, 10**6, 2) if np.ceil(alpha * n - 1e-12) >= 2)
+        assert _fewest_for_two_tail(alpha) == want

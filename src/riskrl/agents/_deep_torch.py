@@ -140,8 +140,19 @@ def fit_preferences(model: Any, x1: np.ndarray, x2: np.ndarray, labels: np.ndarr
                     vi.mul_(b2).addcmul_(g, g, value=1 - b2)
                     step = lr * (mi / (1 - b1**t)) / ((vi / (1 - b2**t)).sqrt() + eps)
                     p.sub_(step)
-        with torch.no_grad():
-            return float(softplus(-sign * (model(t1) - model(t2)).reshape(-1)).mean())
+    return preference_loss(model, x1, x2, labels)
+
+
+def preference_loss(model: Any, x1: np.ndarray, x2: np.ndarray, labels: np.ndarray) -> float:
+    """The Bradley-Terry data loss of ``model`` (mean binary cross-entropy
+    ``softplus(-(2 o - 1) (r(x1) - r(x2)))``, without the l2 term)."""
+    torch = require_torch()
+    t1 = torch.as_tensor(np.asarray(x1, dtype=np.float64))
+    t2 = torch.as_tensor(np.asarray(x2, dtype=np.float64))
+    sign = torch.as_tensor(2.0 * np.asarray(labels, dtype=np.float64) - 1.0)
+    with _single_thread(), torch.no_grad():
+        z = (model(t1) - model(t2)).reshape(-1)
+        return float(torch.nn.functional.softplus(-sign * z).mean())
 
 
 def local_norm_sq(model: Any, state_old: dict[str, np.ndarray], x1: np.ndarray, x2: np.ndarray,

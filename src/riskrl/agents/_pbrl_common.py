@@ -139,8 +139,10 @@ class RewardConfidence:
             p = self.sigma(x)
             slope = (self.sigma(x + eps) - self.sigma(x - eps)) / (2 * eps)
             J = Z * slope[:, None]
-            grad = J.T @ (p - o) + lam * w
-            step = self._solve(J.T @ J + lam * np.eye(self.dim), grad)
+            with np.errstate(over="ignore", invalid="ignore"):  # (_solve checks the result)
+                grad = J.T @ (p - o) + lam * w
+                normal = J.T @ J + lam * np.eye(self.dim)
+            step = self._solve(normal, grad)
             w = w - step
             if np.max(np.abs(step)) < 1e-9:
                 break

@@ -101,6 +101,7 @@ from riskrl.agents._deep_torch import (
     load_reward_state,
     local_norm_sq,
     predict,
+    preference_loss,
     require_torch,
     reward_state,
 )
@@ -427,7 +428,9 @@ class DeepPbRL(BaseAgent):
             trajectories; ``extra`` holds ``true_cvar`` (CVaR_alpha of the true returns),
             ``learned_mean``, ``penalty_fraction`` (trajectories with >= 1 penalty event),
             ``mean_events``, ``mean_velocity``, ``queries`` (cumulative), ``rolled_back``,
-            ``reward_loss``, ``reward_spearman`` (learned vs true return, this batch) and
+            ``reward_loss`` (the preference data loss of the reward model kept after this
+            iteration's update, on every preference so far; NaN once the budget is spent),
+            ``reward_spearman`` (learned vs true return, this batch) and
             ``alpha`` (the CVaR level of the iteration; 1 for the mean objective).
         """
         from riskrl._validation import validate_parameter
@@ -576,7 +579,9 @@ class DeepPbRL(BaseAgent):
             dist = local_norm_sq(self.reward_model_, previous, old_x1, old_x2, _GRAM_REG)
             if dist > self._radius(len(old_x1)):
                 load_reward_state(self.reward_model_, previous)
-                return True, loss
+                # the loss of the model kept, on every preference (it was the discarded fit's)
+                return True, preference_loss(self.reward_model_, self.pref_x1_,
+                                             self.pref_x2_, self.pref_labels_)
         return False, loss
 
     def reward(self, sums: np.ndarray) -> np.ndarray:
