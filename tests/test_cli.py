@@ -83,7 +83,7 @@ def _user_error(tmp_path, args):
     (["reproduce", "ra-pbrl-statc"], "Did you mean 'ra-pbrl-static'?"),
     (["list", "algo"], "Did you mean 'algos'?"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--algo-kwargs",
-      '{"delta": null}', "--out", "{tmp}/r"], "key 'algo_kwargs.delta' is null"),
+      '{"delta": null}', "--out", "{tmp}/r"], "--algo-kwargs: key 'delta' is null"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--root-seed", "3",
       "--out", "{tmp}/r"], "--root-seed is the root of --n-seeds"),
     (["run", "--algo", "kovi", "--env", "riskrl/TabularMDP-v0", "--env-kwargs",
@@ -174,7 +174,7 @@ def test_null_kwarg_then_corrected_command(tmp_path):
     args = ["run", "--algo", STANDIN, "--env", "riskrl/TabularMDP-v0", "--episodes", "2",
             "--env-kwargs", "model=random,S=3,A=2,H=3", "--out", out, "--quiet"]
     bad = invoke(*args, "--algo-kwargs", '{"epsilon": null}')
-    assert bad.exit_code == 2 and "key 'algo_kwargs.epsilon' is null" in bad.output
+    assert bad.exit_code == 2 and "--algo-kwargs: key 'epsilon' is null" in bad.output
     assert not Path(out).exists()
     good = invoke(*args, "--algo-kwargs", '{"epsilon": 0.5}')
     assert good.exit_code == 0, good.output

@@ -85,8 +85,11 @@ def _config_keys_as_flags() -> Iterator[None]:
     try:
         yield
     except ConfigError as exc:
-        text = re.sub(r"^config: key '(\w+)'",
-                      lambda m: "--" + m.group(1).replace("_", "-"), str(exc))
+        def flag(m: re.Match) -> str:
+            name = "--" + m.group(1).replace("_", "-")
+            return name + (f": key {m.group(2)!r}" if m.group(2) else "")
+
+        text = re.sub(r"^config: key '(\w+)(?:\.([^']+))?'", flag, str(exc))
         raise ConfigError(text) from None
 
 
