@@ -108,7 +108,7 @@ def _user_error(tmp_path, args):
     (["run", "--algo", "pbop", "--env", "riskrl/TabularMDP-v0", "--risk", "mean", "--risk",
       "cvar:1", "--out", "{tmp}/r"],  # (two cells of the same runs)
      "--risk lists the same measure twice: 'mean' and 'cvar:1' (Expectation() and "
-     "CVaR(alpha=1.0)) give the same value on every test distribution"),
+     "CVaR(alpha=1.0)) cannot be told apart (they agree to 1e-13"),
     (["reproduce", "ra-pbrl-nested", "--quick", "--seeds", "0,0", "--out", "{tmp}/rp"],
      "must not repeat a seed"),
     (["plot", "{tmp}/nowhere", "--out", "{tmp}/afile"],

@@ -93,9 +93,9 @@ def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
 
     digest = hashlib.sha256()
     for key in sorted(arrays):
-        arr = np.ascontiguousarray(arrays[key])
+        arr = np.asarray(arrays[key])  # (its own shape: 0-d stays 0-d)
         digest.update(f"{key}\0{arr.dtype.str}\0{arr.shape}\0".encode())
-        digest.update(memoryview(arr.reshape(-1)).cast("B"))
+        digest.update(np.ascontiguousarray(arr).reshape(-1).view(np.uint8))
     return digest.hexdigest()
 
 

@@ -696,8 +696,10 @@ def test_evaluate_runs_the_policy_act_returns():
             if term or trunc:
                 break
         assert got[i] == total
-    with pytest.raises(InvalidParameterError, match=r"'step' .* DeepPbRL.act"):
+    with pytest.raises(InvalidParameterError, match=r"'step' parameter of DeepPbRL.act"):
         agent.act(obs, -1)
+    # a stationary policy: any step, also past the training horizon, gives the same action
+    np.testing.assert_array_equal(agent.act(obs, 10 * TINY["horizon"]), agent.act(obs, 0))
 
 
 def test_unknown_env_id_and_the_likelihood_ratio_hint():
@@ -717,3 +719,6 @@ def test_unknown_env_id_and_the_likelihood_ratio_hint():
     for alpha in (1.0, 0.5, 0.3, 0.25, 0.1, 0.07, 1e-3):  # against a direct search
         want = next(n for n in range(2, 10**6, 2) if np.ceil(alpha * n - 1e-12) >= 2)
         assert _fewest_for_two_tail(alpha) == want
+    # closed form: the loop it replaced hung at alpha = 1e-300
+    n = _fewest_for_two_tail(1e-300)
+    assert np.ceil(1e-300 * n - 1e-12) >= 2 and n % 2 == 0

@@ -202,3 +202,24 @@ def test_load_refuses_a_model_of_another_size(tmp_path):
                                                         r"agent was trained on one with \(H, S, A\) "
                                                         r"= \(3, 3, 2\)"):
             ICVaRRM.load(tmp_path / "a", random_mdp(S, A, H, 0))
+
+
+def test_load_names_inconsistent_counts(tmp_path):
+    """counts_ of the wrong shape beside a matching q_ printed the same (H, S, A) twice."""
+    import json
+
+    from riskrl._io import read_npz, write_npz
+
+    model = random_mdp(3, 2, 3, 0)
+    ICVaRRM(model).learn(2)
+    agent = ICVaRRM(model)
+    agent.learn(2)
+    agent.save(tmp_path / "a")
+    meta = json.loads((tmp_path / "a" / "params.json").read_text())
+    del meta["state_sha256"]  # (a file of an older version: checked array by array)
+    (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
+    arrays = read_npz(tmp_path / "a" / "state.npz")
+    write_npz(tmp_path / "a" / "state.npz", {**arrays, "counts_": arrays["counts_"][:, :2]})
+    with pytest.raises(InvalidParameterError, match=r"saved counts_ have shape \(3, 2, 2, 3\), "
+                                                    r"not \(H or 1, S, A, S\) = \(3 or 1, 3, 2, 3\)"):
+        ICVaRRM.load(tmp_path / "a", model)

@@ -7,7 +7,7 @@ import gymnasium
 import numpy as np
 import pytest
 
-from riskrl.agents import KOVI
+from riskrl.agents import KOVI, RAUCB
 from riskrl.agents.checks import check_agent
 from riskrl.errors import InvalidParameterError
 from riskrl.risk import Expectation
@@ -69,12 +69,26 @@ def test_a_lam_too_small_for_repeated_states_is_refused(lam):
 
     model = TabularModel(np.ones((1, 1, 1)), np.full((1, 1), 0.3), horizon=1)
     env = gymnasium.make("riskrl/TabularMDP-v0", model=model)
-    with pytest.raises(InvalidParameterError, match=r"'lam' parameter \(the kernel ridge "
-                                                    r"regulariser\) is too small for this data: "
-                                                    rf"lam = {lam!r}, and at center 2"):
+    with pytest.raises(InvalidParameterError, match=r"'lam' parameter of KOVI is too small "
+                                                    rf"for this data: lam = {lam!r}, and at "
+                                                    r"center 2 .* Use lam >= 1e-8 \* k\(z, z\)"):
         KOVI(env, kernel="onehot", lam=lam, beta=0.0).learn(50)
     agent = KOVI(env, kernel="onehot", lam=1e-8, beta=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # (nor a saturation warning: the range has width 0)
         agent.learn(50)
     assert agent.q_values([0], 0)[0, 0] == pytest.approx(0.3, abs=1e-12)
+
+
+def test_a_kernel_that_dwarfs_the_default_lam_says_so():
+    """A kernel of scale 1e10 leaves the default lam ~ 1 at 1e-10 of k(z, z): the message must
+    not tell a user on the default to use the default."""
+    from riskrl.envs.tabular import TabularModel
+
+    model = TabularModel(np.ones((1, 1, 2, 1)), np.full((1, 1, 2), 0.3), horizon=1)
+    env = gymnasium.make("riskrl/TabularMDP-v0", model=model)
+    with pytest.raises(InvalidParameterError, match=r"RAUCB: the kernel's scale dwarfs the ridge "
+                                                    r"lam = 1.02 \(the default 1 \+ 1/T\).*"
+                                                    r"k\(z, z\) = 1e\+10"):
+        RAUCB(env, kernel="onehot", action_kernel=1e10 * np.ones((2, 2)), beta=0.0,
+              n_samples=1).learn(50)

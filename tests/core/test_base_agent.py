@@ -113,6 +113,11 @@ def test_load_refuses_a_state_from_another_save(tmp_path):
     with pytest.raises(InvalidParameterError, match=r"state.npz' does not match .*params.json' "
                                                     r"\(its checksum differs\)"):
         _Agent.load(tmp_path / "a", env="E")
+    # a 0-d array and a 1-element array hash apart (ascontiguousarray made both (1,))
+    from riskrl._io import arrays_digest
+
+    assert arrays_digest({"x": np.array(1.5)}) != arrays_digest({"x": np.array([1.5])})
+    assert arrays_digest({"t": np.array(["2026-12-15"], dtype="datetime64[D]")})  # (no error)
     del meta["state_sha256"]  # a file of an older version: no checksum, loaded as it is
     (tmp_path / "a" / "params.json").write_text(json.dumps(meta))
     np.testing.assert_array_equal(_Agent.load(tmp_path / "a", env="E").table_, b.table_)

@@ -125,7 +125,7 @@ def test_risks_of_the_same_function_are_refused(pair):
 
     base = {"algo": "pbop", "env": "riskrl/TabularMDP-v0"}
     with pytest.raises(ConfigError, match=rf"same measure twice: '{pair[0]}' and '{pair[1]}' "
-                                          r"\(.+\) give the same value on every test"):
+                                          r"\(.+\) cannot be told apart \(they agree to 1e-13"):
         resolve_config({**base, "risk": list(pair)})
 
 

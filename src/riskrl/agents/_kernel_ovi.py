@@ -231,7 +231,7 @@ class KernelOVI(BaseAgent):
 
     def _new_group(self, g: int):
         if self._solver() == "exact":
-            return ExactGroup(self.lam_)
+            return ExactGroup(self.lam_, self._owner, self.lam is None)
         return NystromGroup(self.lam_, self._group_capacities()[g], self.landmark_tol,
                             self._raw[2])
 

@@ -141,12 +141,18 @@ class ExactGroup:
     ----------
     lam : float > 0
         The ridge ``lam`` of (K + lam I).
+    owner : str, default="the kernel learner"
+        Who asks, for the message when (K + lam I) loses its precision.
+    lam_is_default : bool, default=False
+        Whether ``lam`` is the learner's default (1 + 1/T), for that message.
     """
 
     is_exact = True
 
-    def __init__(self, lam: float):
+    def __init__(self, lam: float, owner: str = "the kernel learner",
+                 lam_is_default: bool = False):
         self.lam = float(lam)
+        self.owner, self.lam_is_default = owner, lam_is_default
         self.chol = _Cholesky()
         self.n_centers = 0
 
@@ -164,12 +170,18 @@ class ExactGroup:
         # with a tiny lam) the factor has lost most of its digits: Q came out NaN, or off by
         # 1e-2, or -1 / schur divided by zero.
         if not schur > 1e-9 * (kself + self.lam):
+            where = (f"at center {self.n_centers + 1} (a state close to or equal to earlier "
+                     f"ones) the system K + lam I lost its precision (pivot {schur:.3g}, below "
+                     f"1e-9 of k(z, z) + lam, with k(z, z) = {kself:.3g})")
+            if self.lam_is_default:
+                raise InvalidParameterError(
+                    f"{self.owner}: the kernel's scale dwarfs the ridge lam = {self.lam:.6g} "
+                    f"(the default 1 + 1/T): {where}. Scale the kernel down (an action-kernel "
+                    "matrix of that size), or pass lam >= 1e-8 * k(z, z).")
             raise InvalidParameterError(
-                f"The 'lam' parameter (the kernel ridge regulariser) is too small for this "
-                f"data: lam = {self.lam!r}, and at center {self.n_centers + 1} (a state close "
-                f"to or equal to earlier ones) the system K + lam I lost its precision "
-                f"(pivot {schur:.3g}, below 1e-9 of k(z, z) + lam). Use lam >= 1e-8 or the "
-                "default (None: 1 + 1/T).")
+                f"The 'lam' parameter of {self.owner} is too small for this data: lam = "
+                f"{self.lam!r}, and {where}. Use lam >= 1e-8 * k(z, z), or the default "
+                "(lam=None: 1 + 1/T).")
         self.n_centers += 1
         v = np.append(-w, 1.0)
         return True, [(v, -1.0 / schur)]

@@ -80,7 +80,7 @@ from riskrl._validation import (
     NoneOk,
     StrOptions,
     check_observations,
-    check_step,
+    validate_parameter,
 )
 from riskrl.agents._base import BaseAgent, History, check_learn_options
 from riskrl.agents._deep_policy import (
@@ -433,7 +433,6 @@ class DeepPbRL(BaseAgent):
             ``reward_spearman`` (learned vs true return, this batch) and
             ``alpha`` (the CVaR level of the iteration; 1 for the mean objective).
         """
-        from riskrl._validation import validate_parameter
 
         validate_parameter("n_iterations", n_iterations, [Interval(Integral, 1, None)],
                            "DeepPbRL.learn")
@@ -604,11 +603,11 @@ class DeepPbRL(BaseAgent):
 
     def act(self, observation: Any, step: int = 0) -> np.ndarray:
         """The deterministic mean policy ``clip(f_mu(normalise(observation)), -1, 1)``, as
-        float32 (the action space's dtype); ``step`` (in ``[0, horizon)``) does not change it:
-        the policy is stationary."""
+        float32 (the action space's dtype); ``step`` (an int >= 0) does not change it: the
+        policy is stationary, and may run past the training horizon."""
         self._check_learned()
         self._check_structure("act")
-        check_step(step, int(self.horizon), "DeepPbRL.act")
+        validate_parameter("step", step, [Interval(Integral, 0, None)], "DeepPbRL.act")
         obs = check_observations(observation, "DeepPbRL.act", shape=(len(self.obs_mean_),),
                                  batch=False)
         z = self._normalizer().normalize(obs)
@@ -672,8 +671,6 @@ class DeepPbRL(BaseAgent):
         results : dict of ndarray of shape (n_episodes,)
             ``return`` (true, undiscounted), ``events`` (penalty steps), ``mean_velocity``.
         """
-        from riskrl._validation import validate_parameter
-
         validate_parameter("n_episodes", n_episodes, [Interval(Integral, 1, None)],
                            "DeepPbRL.evaluate")
         validate_parameter("seed", seed, [Interval(Integral, 0, None)], "DeepPbRL.evaluate")
@@ -739,11 +736,19 @@ class DeepPbRL(BaseAgent):
 
 def _fewest_for_two_tail(alpha: float) -> int:
     """The fewest (even) trajectories with ceil(alpha * n) >= 2 in the alpha-tail."""
-    n = int(np.floor(1.0 / alpha))
-    n += n % 2
-    while np.ceil(alpha * n - 1e-12) < 2:
+    import math
+
+    n = math.floor((1.0 + 1e-12) / alpha)  # (closed form: a loop of +2 hung at alpha = 1e-300)
+    n = max(2, n - n % 2)
+    for _ in range(4):  # (rounding of the closed form: a step or two either way)
+        if math.ceil(alpha * n - 1e-12) >= 2:
+            break
         n += 2
-    return max(n, 2)
+    else:  # (at alpha ~ 1e-300 a step of 2 is below the float spacing of alpha * n)
+        return 2 * math.ceil(1.0 / alpha)
+    while n > 2 and math.ceil(alpha * (n - 2) - 1e-12) >= 2:
+        n -= 2
+    return n
 
 
 def _vector_dims(venv: Any) -> tuple[int, int]:

@@ -237,11 +237,16 @@ class ICVaRRM(BaseAgent):
         counts = getattr(self, "counts_", None)
         if q is None or counts is None:
             raise InvalidParameterError("ICVaRRM.load: the saved state.npz lacks q_ or counts_.")
-        if q.shape != (H, S, A) or counts.shape[1:] != (S, A, S) or counts.shape[0] not in (1, H):
+        if q.shape != (H, S, A):
             raise InvalidParameterError(
                 f"ICVaRRM.load: the model passed has (H, S, A) = {(H, S, A)}, but the saved "
                 f"agent was trained on one with (H, S, A) = {q.shape}; pass the model it was "
                 "trained on.")
+        if counts.shape[1:] != (S, A, S) or counts.shape[0] not in (1, H):
+            raise InvalidParameterError(
+                f"ICVaRRM.load: the saved counts_ have shape {counts.shape}, not (H or 1, S, A, "
+                f"S) = ({H} or 1, {S}, {A}, {S}) as q_ and the model: the file was changed after "
+                "saving, or mixes two saves.")
         if not (np.isfinite(q).all() and np.isfinite(counts).all() and (counts >= 0).all()):
             raise InvalidParameterError(
                 "ICVaRRM.load: the saved q_ or counts_ hold NaN, infinite or negative values.")

@@ -164,8 +164,9 @@ def _no_equivalent_risks(risks: list[str], source: str) -> None:
             if np.isfinite(v).all() and np.allclose(v, other, rtol=1e-13, atol=1e-13):
                 raise ConfigError(
                     f"{source}: key 'risk' lists the same measure twice: {name!r} and {risk!r} "
-                    f"({other_rho!r} and {rho!r}) give the same value on every test "
-                    "distribution, so they would be two cells of the same runs.")
+                    f"({other_rho!r} and {rho!r}) cannot be told apart (they agree to 1e-13 on "
+                    "every test distribution), so they would be two cells of the same runs. "
+                    "Keep one of them.")
         values.append((v, risk, rho))
 
 
