@@ -26,7 +26,9 @@ def test_demo_prints_both_alphas_and_saves_routes(tmp_path):
     for r, (_, t) in zip(rows, table.iterrows()):
         assert float(r[1]) == pytest.approx(t["mean"], abs=0.006)
         assert float(r[2]) == pytest.approx(t["cvar_0.1"], abs=0.006)
-        assert t["min"] <= t["cvar_0.1"] <= t["mean"]
+        # strictly: the slip noise spreads the returns, so the lower 10% tail lies below the
+        # mean (a CVaR column that was the mean passed with <=)
+        assert t["min"] <= t["cvar_0.1"] < t["mean"] - 0.01
     routes = tmp_path / "a" / ROUTES_FILE
     assert out["routes"] == routes and routes.stat().st_size > 0
     assert str(routes.resolve()) in text

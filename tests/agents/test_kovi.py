@@ -92,3 +92,22 @@ def test_a_kernel_that_dwarfs_the_default_lam_says_so():
                                                     r"k\(z, z\) = 1e\+10"):
         RAUCB(env, kernel="onehot", action_kernel=1e10 * np.ones((2, 2)), beta=0.0,
               n_samples=1).learn(50)
+
+
+def test_kovi_regret_is_the_exact_nested_regret_of_each_episode():
+    """KOVI's history regret was never checked (zero or halved regrets passed): it is
+    V*(s0) - V^pi_k(s0) of the risk-neutral objective (KOVI's own) for each episode's greedy
+    policy, re-derived here with the planner."""
+    from riskrl.envs.tabular import random_mdp
+    from riskrl.planning import nested_policy_value, nested_value_iteration
+    from riskrl.risk import Expectation
+
+    model = random_mdp(3, 2, 3, 0)
+    agent = KOVI(gymnasium.make("riskrl/TabularMDP-v0", model=model), kernel="onehot",
+                 beta=0.5, seed=0)
+    hist = agent.learn(60)
+    _, V_star, _ = nested_value_iteration(model, Expectation())
+    want = [V_star[0, 0] - nested_policy_value(model, Expectation(), pi)[0, 0]
+            for pi in hist.extra["policy"]]
+    np.testing.assert_allclose(hist.regret, want, rtol=0, atol=1e-12)
+    assert hist.regret.max() > 0.01 and hist.regret.min() >= -1e-12

@@ -389,10 +389,12 @@ def test_tabular_onehot_learns_with_sublinear_regret():
     policy = np.stack([agent.q_values(np.arange(3), h).argmax(axis=1) for h in range(3)])
     gap = V_star[0, 0] - nested_policy_value(model, CVaR(0.2), policy)[0, 0]
     assert gap < 0.05 * abs(V_star[0, 0]), gap
-    # The history's regret is the exact nested regret of the executed policies.
-    pi = hist.extra["policy"][-1]
-    assert np.isclose(hist.regret[-1], V_star[0, 0] - nested_policy_value(
-        model, CVaR(0.2), pi)[0, 0])
+    # The history's regret is the exact nested regret of the executed policies, at every
+    # episode (the last one alone is 0 once the policy is optimal: a regret halved passed).
+    want = [V_star[0, 0] - nested_policy_value(model, CVaR(0.2), pi)[0, 0]
+            for pi in hist.extra["policy"]]
+    np.testing.assert_allclose(hist.regret, want, rtol=0, atol=1e-12)
+    assert hist.regret[:100].max() > 0.1  # (the early policies are suboptimal)
 
 
 def test_tabular_equals_reference():
@@ -442,8 +444,13 @@ def test_navigation_smoke():
     env = gymnasium.make("riskrl/RobotNavigation-v0")
     agent = RAUCB(env, risk=CVaR(0.5), n_samples=5, beta=5.0, length_scale=1.0)
     hist = agent.learn(3)
-    assert len(hist) == 3 and np.all(np.isfinite(hist.returns))
-    assert agent.act(env.reset(seed=0)[0], 0) in range(4)
+    r_min, r_max = env.unwrapped.reward_bounds
+    H = env.unwrapped.horizon
+    assert len(hist) == 3 and ((H * r_min <= hist.returns) & (hist.returns <= H * r_max)).all()
+    obs = env.reset(seed=0)[0]
+    q = agent.q_values(obs[None], 0)[0]
+    assert agent.act(obs, 0) == int(np.argmax(q)) and np.isfinite(q).all()
+    assert (q <= agent.clip_[1, 0]).all() and (q >= agent.clip_[0, 0]).all()
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -497,7 +504,9 @@ def test_env_without_weak_simulator_is_refused():
 
 def test_bad_learn_and_act_arguments():
     agent = RAUCB(SyntheticMDP(horizon=3), n_samples=2)
-    with pytest.raises(Exception, match="not trained"):
+    from riskrl.errors import RiskrlError
+
+    with pytest.raises(RiskrlError, match=r"This RAUCB is not trained: call learn\(\) or load\(\)"):
         agent.act(np.zeros(2), 0)
     with pytest.raises(InvalidParameterError, match="'n_episodes'"):
         agent.learn(0)

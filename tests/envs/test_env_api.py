@@ -34,6 +34,8 @@ def test_env_declares_horizon_and_reward_bounds(env_id):
     assert isinstance(env.horizon, int) and env.horizon >= 1
     r_min, r_max = env.reward_bounds
     assert np.isfinite(r_min) and np.isfinite(r_max) and r_min <= r_max
+    if hasattr(env, "model"):  # a tabular model: exactly the range of its reward table
+        assert (r_min, r_max) == (float(env.model.R.min()), float(env.model.R.max()))
     env.close()
 
 

@@ -76,7 +76,11 @@ def test_tabular_cell_and_round_trip(algo, tmp_path):
     for rel, data in result.agent_files.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(data)
-    agent.learn(cell["episodes"], **learn_kwargs)
+    history = agent.learn(cell["episodes"], **learn_kwargs)
+    # the cell's columns are the agent's own history (whose regret each agent's tests
+    # re-derive exactly): a regret of zeros or halved used to pass here
+    np.testing.assert_array_equal(frame["regret"].to_numpy(), history.regret)
+    np.testing.assert_array_equal(frame["return"].to_numpy(), history.returns)
     cls = load_agent_class(algo)
     takes_model = [*inspect.signature(cls.__init__).parameters][1] == "model"
     model = env.unwrapped.model
@@ -88,8 +92,19 @@ def test_tabular_cell_and_round_trip(algo, tmp_path):
     # history-dependent ones too (through their returns on common episode seeds)
     from riskrl.experiments.evaluation import evaluate_policy
 
-    np.testing.assert_array_equal(evaluate_policy(env, loaded.act, 20, seed=1),
-                                  evaluate_policy(env, agent.act, 20, seed=1))
+    returns = evaluate_policy(env, agent.act, 20, seed=1)
+    np.testing.assert_array_equal(evaluate_policy(env, loaded.act, 20, seed=1), returns)
+    # and evaluate_policy against a hand loop: episode i reset with the i-th word of
+    # SeedSequence(1), the model's rewards summed
+    words = np.random.SeedSequence(1).generate_state(20)
+    for i, word in enumerate(words):
+        s, _ = env.reset(seed=int(word))
+        total = 0.0
+        for h in range(model.horizon):
+            a = agent.act(s, h)
+            total += float(model.R[h, int(s), int(a)])
+            s, _, _, _, _ = env.step(a)
+        assert returns[i] == pytest.approx(total, abs=1e-12)
 
 
 def test_pbrl_teacher_weights():

@@ -409,6 +409,7 @@ def test_evaluate_uses_the_saved_teacher_weights(tmp_path):
     env.close()
     assert w == kw["teacher"].w_star.tolist()
     base = evaluate_run(out, n_episodes=5, write=False)
+    assert abs(base["mean"].iloc[0]) > 1e-3  # (else doubling w* could not show)
     path.write_text(json.dumps({"w_star": [2.0 * x for x in w]}))  # as if trained with 2 w*
     doubled = evaluate_run(out, n_episodes=5, write=False)
     assert doubled["mean"].iloc[0] == pytest.approx(2.0 * base["mean"].iloc[0], rel=1e-12)

@@ -129,7 +129,9 @@ def test_means_of_atoms_near_float_max():
     v = np.array([1e308, 1.5e308])  # finite, but their sum overflows
     assert Expectation()(v) == 1.25e308 == Expectation()(v, [0.5, 0.5])
     assert MeanSemideviation(1.0, 2.0)(v) == pytest.approx(MeanSemideviation(1.0, 2.0)(v, [0.5, 0.5]))
-    assert np.isfinite(MeanSemideviation(1.0, 2.0)(v))
+    # closed form: 1.25e308 - sqrt(0.5 * 0.25e308^2) = 1.25e308 - 0.25e308 / sqrt(2)
+    assert MeanSemideviation(1.0, 2.0)(v) == pytest.approx(1.25e308 - 0.25e308 / math.sqrt(2),
+                                                           rel=1e-14)
 
 
 def test_cvar_tail_mass_exact_for_alpha_far_below_an_ulp_of_the_weights():
@@ -173,6 +175,8 @@ def test_no_overflow_at_magnitude_1e6():
     v = rng.normal(size=(50, 30)) * 1e6
     for rho in ALL_MEASURES:
         assert np.all(np.isfinite(rho(v))), rho
+        if rho.is_coherent:  # positive homogeneity, at this magnitude too
+            np.testing.assert_allclose(rho(v), 1e6 * rho(v / 1e6), rtol=1e-10, err_msg=repr(rho))
     assert EntropicRisk(1.0)(np.array([-1e6, 0.0])) == pytest.approx(-1e6 + math.log(2), rel=1e-15)
     assert EntropicRisk(1.0)(np.array([0.0, 1e6])) == pytest.approx(math.log(2), rel=1e-12)
     x = rng.normal(size=(20, 30))
@@ -261,4 +265,6 @@ def test_no_stray_warning_near_the_float64_range():
     x = np.random.default_rng(0).normal(size=1000) * 2e307
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert np.isfinite(Expectation()(x)) and np.isfinite(MeanSemideviation(0.5)(x))
+        assert Expectation()(x) == pytest.approx(2e307 * (x / 2e307).mean(), rel=1e-13)
+        assert MeanSemideviation(0.5)(x) == pytest.approx(
+            2e307 * MeanSemideviation(0.5)(x / 2e307), rel=1e-12)
