@@ -409,3 +409,19 @@ def test_simulator_conditional_law_tracks_volatility_and_volume(raw, train_env):
             means.append((sim.mean(), true.mean()))
         (sim_lo, true_lo), (sim_hi, true_hi) = means
         assert sim_hi - sim_lo > keep * (true_hi - true_lo) > 0
+
+
+def test_the_declared_bounds_are_set_by_training_bars():
+    """reward_bounds and the observation box are taken over both splits (so that every test
+    step lies within them); docs/forex.md says that on the 2017 data the training split alone
+    gives the same numbers, so the test split changes no result. Checked here."""
+    from riskrl.envs._forex_data import forex_features
+
+    f = forex_features()
+    train = f.splits["train"]
+    z_train = np.r_[train.z_ret[1:], train.z_vol[1:]]
+    assert f.max_abs_pnl == float(np.max(np.abs(train.pnl[1:])))
+    assert (f.z_low, f.z_high) == (float(z_train.min()), float(z_train.max()))
+    test = f.splits["test"]
+    z_test = np.r_[test.z_ret[1:], test.z_vol[1:]]
+    assert -5.5 < z_test.min() and z_test.max() < 4.5 and np.max(np.abs(test.pnl[1:])) < 0.005
