@@ -123,8 +123,8 @@ def run_demo(echo: Callable[[str], None] = print, out_dir: str | os.PathLike | N
     for r in rows:
         echo(f"{r['alpha']:>6g}{r['mean']:>9.2f}{r['cvar_0.1']:>10.2f}{r['min']:>9.2f}"
              f"{r['goal']:>7.0%}{r['fell']:>7.0%}{r['cliff_dist']:>12.2f}")
-    echo("(return over the evaluation episodes; cliff dist = mean over episodes of the "
-         "smallest distance to the cliff above its middle, x in [2, 10])")
+    echo("(return over the evaluation episodes; cliff dist = mean, over the episodes that pass "
+         "x in [2, 10], of the smallest distance to the cliff there)")
     routes = nav.plot_routes(env, panels, folder / ROUTES_FILE, n_paths=25)
     echo(f"Route picture saved to {routes.resolve()}")
     _risk_table(echo)
