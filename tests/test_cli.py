@@ -116,6 +116,15 @@ def _user_error(tmp_path, args):
     (["reproduce", "ra-pbrl-static", "--quick", "--out", "{tmp}/afile"],
      "--out '{tmp}/afile' exists and is not a directory."),
     (["demo", "--out", "{tmp}/afile"], "--out '{tmp}/afile' exists and is not a directory."),
+    (["run", "--algo", "deep-pbrl", "--env", "riskrl/RobotNavigation-v0", "--env-kwargs",
+      "horizon=5", "--out", "{tmp}/r"],  # (failed in the cell, after a misleading refusal)
+     "DeepPbRL needs a Box action space and flat Box observations"),
+    (["run", "--algo", "deep-pbrl-neutral", "--env", "riskrl/TabularMDP-v0", "--out",
+      "{tmp}/r"],  # (a raw TypeError from the env, in the cell)
+     "'riskrl/TabularMDP-v0' has discrete actions. For discrete actions use RAUCB or KOVI"),
+    (["run", "--algo", "ra-ucb", "--env", "riskrl/RiskyHalfCheetah-v0", "--risk", "var:0.1",
+      "--out", "{tmp}/r"],  # (the non-coherence hint came first and led to this one)
+     "RAUCB needs an environment with a weak simulator"),
     (["run", "--algo", "icvar-rm", "--env", "riskrl/TabularMDP-v0", "--teacher-kwargs",
       "temperature=2", "--out", "{tmp}/r"],
      "teacher_kwargs are given but no algorithm of the grid (icvar-rm) learns from a"),

@@ -109,3 +109,10 @@ class CrashSeedZeroStandIn(TabularStandIn):
         if self.seed == 0:
             os._exit(1)
         return super().learn(n_episodes, progress)
+
+
+class FailingStandIn(TabularStandIn):
+    """Raises in learn, every time (a failure that a retry repeats)."""
+
+    def learn(self, n_episodes: int, progress: bool = False) -> History:
+        raise RuntimeError("this stand-in always fails")

@@ -447,6 +447,19 @@ def test_a_cell_that_always_crashes_fails_alone(tmp_path):
     assert len(list((out / "cells").glob("*[0-9a-f].parquet"))) == 3
 
 
+def test_a_sweep_where_every_cell_failed_says_none_finished(tmp_path):
+    """'the finished ones are saved ... re-run the same command to retry' was printed when no
+    cell had finished, for a failure that a retry repeats."""
+    from riskrl.experiments.sweep import SweepError
+
+    config = {**CONFIG, "algo": "standin_agent:FailingStandIn", "risk": "cvar:0.1",
+              "seed": [0, 1], "eval_episodes": 0}
+    with pytest.raises(SweepError, match=r"2 of 2 cells failed; none finished \(the folder "
+                                          r".* keeps the config; fix the cause below.*"
+                                          r"RuntimeError: this stand-in always fails"):
+        run_sweep(config, tmp_path / "run", workers=1, max_retries=0, quiet=True)
+
+
 def _tiny_result(with_eval: bool = True):
     from types import SimpleNamespace
 

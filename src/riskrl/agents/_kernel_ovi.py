@@ -130,7 +130,9 @@ class KernelOVI(BaseAgent):
         env = self.env
         if not isinstance(env.action_space, spaces.Discrete):
             raise InvalidParameterError(
-                f"{self._owner} needs a Discrete action space. Got {env.action_space!r}.")
+                f"{self._owner} needs a Discrete action space. Got {env.action_space!r}. "
+                "For continuous actions riskrl has the deep preference learner (DeepPbRL; "
+                "deep-pbrl / deep-pbrl-neutral on the command line).")
         A = int(env.action_space.n)
         obs = env.observation_space
         if isinstance(obs, spaces.Discrete):

@@ -322,6 +322,14 @@ class DeepPbRL(BaseAgent):
         spec = getattr(self.env_id, "spec", None) if isinstance(self.env_id, gymnasium.Env) \
             else None
         env_id = spec.id if spec is not None else self.env_id
+        # the kind of env first (cheap for riskrl's own ids and for instances): the horizon
+        # advice below would lead nowhere on an env DeepPbRL cannot use, and the run used to
+        # fail only in its worker, after the sweep had started
+        act_space = (self.env_id.action_space if isinstance(self.env_id, gymnasium.Env)
+                     else None)
+        self.check_env_id(env_id)
+        if act_space is not None and not isinstance(act_space, gymnasium.spaces.Box):
+            raise InvalidParameterError(_DISCRETE.format(env_id=env_id))
         if horizon is not None and horizon != self.horizon:
             how = ("DeepPbRL sets the env's horizon from its 'horizon' parameter; set that one "
                    "instead." if env_id in ENV_IDS else
@@ -337,6 +345,15 @@ class DeepPbRL(BaseAgent):
                 f"the agent's own 'horizon' is {self.horizon!r}: DeepPbRL runs trajectories of "
                 "'horizon' steps and does not set the horizon of an env that is not riskrl's "
                 f"(a saved agent would not load back): pass horizon={own!r}.")
+
+    @classmethod
+    def check_env_id(cls, env_id: Any) -> None:
+        """Refuse riskrl's own envs with discrete actions (navigation, forex, tabular) by id,
+        before any env is made (the experiment runner calls it first)."""
+        from riskrl.envs import ENV_IDS
+
+        if env_id in ENV_IDS and env_id != "riskrl/RiskyHalfCheetah-v0":
+            raise InvalidParameterError(_DISCRETE.format(env_id=env_id))
 
     def _env_spec(self) -> tuple[str, dict[str, Any]]:
         from riskrl.envs import ENV_IDS
@@ -732,6 +749,12 @@ class DeepPbRL(BaseAgent):
         self.reward_model_ = build_reward_model(self.pref_x1_.shape[1], self.reward_hidden,
                                                 self._rng(0, 1))
         load_reward_state(self.reward_model_, state)
+
+
+_DISCRETE = ("DeepPbRL needs a Box action space and flat Box observations (e.g. "
+             "riskrl/RiskyHalfCheetah-v0 or a MuJoCo env); {env_id!r} has discrete actions. "
+             "For discrete actions use RAUCB or KOVI (ra-ucb, kovi), or on tabular models the "
+             "preference learners (ra-pbrl, pbop, icvar-rlhf).")
 
 
 def _fewest_for_two_tail(alpha: float) -> int:

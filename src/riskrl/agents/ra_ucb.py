@@ -246,6 +246,10 @@ class RAUCB(KernelOVI):
     def _validate_params(self) -> None:
         super()._validate_params()
         rho = risk_measure(self.risk) if isinstance(self.risk, str) else self.risk
+        # the env first: allow_noncoherent would not help on an env RA-UCB cannot use
+        require_weak_simulator(self.env, "RAUCB")
+        self._check_env_declares()
+        self._check_spaces()
         if not rho.is_coherent and not self.allow_noncoherent:
             raise InvalidParameterError(
                 f"The 'risk' parameter of RAUCB must be a coherent risk measure (RA-UCB's "
@@ -253,9 +257,6 @@ class RAUCB(KernelOVI):
                 "pass allow_noncoherent=True to use it anyway (on the command line: "
                 "--algo-kwargs allow_noncoherent=true)."
             )
-        require_weak_simulator(self.env, "RAUCB")
-        self._check_env_declares()
-        self._check_spaces()
         self.risk_ = rho
 
     def _rho(self, values: np.ndarray) -> np.ndarray:

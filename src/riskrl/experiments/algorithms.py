@@ -221,8 +221,9 @@ def risk_alpha(risk: str, algo: str) -> float:
     if isinstance(rho, Expectation):
         return 1.0
     raise InvalidParameterError(
-        f"Algorithm {algo!r} optimises a CVaR objective: its 'risk' must be 'cvar:<alpha>' or "
-        f"'mean'. Got {risk!r} instead."
+        f"Algorithm {algo!r} takes its objective as a CVaR level (the one it optimises, or "
+        f"for a risk-neutral baseline the one its regret is measured in): its 'risk' must be "
+        f"'cvar:<alpha>' or 'mean'. Got {risk!r} instead."
     )
 
 
@@ -514,6 +515,9 @@ def build_agent(cell: dict[str, Any]) -> tuple[Any, Any, dict[str, Any]]:
     kwargs = dict(cell.get("algo_kwargs") or {})
     user_keys = set(kwargs)
     _check_reserved(name, cls, kwargs)
+    check_env_id = getattr(cls, "check_env_id", None)  # (an agent's own refusal by env id,
+    if callable(check_env_id):                          # before the env and its kwargs)
+        check_env_id(cell["env"])
     env, model = build_env(cell["env"], cell.get("env_kwargs"), seed,
                            horizon=agent_horizon(cls, kwargs))
     first = names[0] if names else None

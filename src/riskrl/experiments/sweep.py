@@ -304,9 +304,12 @@ def run_sweep(
             frame = _rundir.merge(out, cells)
     if failures:
         cell, exc = failures[0]
+        saved = (f"none finished (the folder {str(out)!r} keeps the config; fix the cause "
+                 "below, then re-run)" if len(failures) == len(cells) else
+                 f"the finished ones are saved in {str(out)!r} (re-run the same command to "
+                 "retry the others)")
         raise SweepError(
-            f"{len(failures)} of {len(cells)} cells failed; the finished ones are saved in "
-            f"{str(out)!r} (re-run the same command to retry). First failure: algo="
+            f"{len(failures)} of {len(cells)} cells failed; {saved}. First failure: algo="
             f"{cell['algo']!r} env={cell['env']!r} risk={cell['risk']!r} seed={cell['seed']}: "
             f"{type(exc).__name__}: {exc}"
         )
