@@ -7,6 +7,12 @@ joint gaps, refinement), regret (exact evaluation of the executed policies with 
 and interaction (sampling both trajectories and the teacher), plus the one-off exact optimum
 (V*, computed inside ``learn``) and the exact planners alone.
 
+First, the reference comparison: on the largest model brute force can enumerate (S = A = 2,
+H = 4: all 2^15 = 32,768 deterministic history-dependent policies, every path's probability
+exact), the exact static and nested planners against the brute-force maximum over every
+policy, same input, same process: equal values, and ``speedup_vs_bruteforce_<objective>: <x>``
+(best of 3 timings each).
+
 Usage::
 
     python benchmarks/ra_pbrl.py [--episodes 1000] [--seed 0] [--embedding counts|indicator]
@@ -33,6 +39,36 @@ from riskrl.preferences import (
 )
 
 
+def _best_of(fn, n: int = 3) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def _versus_brute_force(seed: int, alpha: float) -> None:
+    """The exact trajectory planners against brute force over every history policy."""
+    from riskrl.planning._traj_brute import PathPolicies
+
+    S, A, H = 2, 2, 4
+    model = random_mdp(S, A, H, rng=seed)
+    emb = visit_count_embedding(model)
+    w = np.random.default_rng(seed + 1).uniform(size=emb.dim)
+    brute = PathPolicies(S, A, H, emb)
+    planners = {"static": static_trajectory_plan, "nested": nested_trajectory_plan}
+    for objective, planner in planners.items():
+        t_brute, values = _best_of(lambda o=objective: brute.values(model.P, w[None], o, alpha))
+        t_exact, plan = _best_of(lambda p=planner: p(model, w, emb, alpha))
+        best = float(values[:, 0].max())
+        print(f"{objective} CVaR_{alpha}, S = A = 2, H = 4 ({brute.n_policies} history "
+              f"policies): exact planner {plan.value:.12f} in {t_exact * 1e3:.2f} ms, brute "
+              f"force {best:.12f} in {t_brute * 1e3:.1f} ms (equal: "
+              f"{abs(plan.value - best) <= 1e-12})")
+        print(f"speedup_vs_bruteforce_{objective}: {t_brute / t_exact:.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=1000)
@@ -41,6 +77,7 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=0.1)
     parser.add_argument("--embedding", choices=["counts", "indicator"], default="counts")
     args = parser.parse_args()
+    _versus_brute_force(args.seed, args.alpha)
     model = random_mdp(4, 3, 6, rng=args.seed, stationary=True)
     make = visit_count_embedding if args.embedding == "counts" else visited_indicator_embedding
     emb = make(model)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -121,10 +122,12 @@ def _user_error(tmp_path, args):
      "DeepPbRL needs a Box action space and flat Box observations"),
     (["run", "--algo", "deep-pbrl-neutral", "--env", "riskrl/TabularMDP-v0", "--out",
       "{tmp}/r"],  # (a raw TypeError from the env, in the cell)
-     "'riskrl/TabularMDP-v0' has discrete actions. For discrete actions use RAUCB or KOVI"),
-    (["run", "--algo", "ra-ucb", "--env", "riskrl/RiskyHalfCheetah-v0", "--risk", "var:0.1",
-      "--out", "{tmp}/r"],  # (the non-coherence hint came first and led to this one)
-     "RAUCB needs an environment with a weak simulator"),
+     "'riskrl/TabularMDP-v0' has a Discrete action space. For discrete actions use RAUCB"),
+    pytest.param(["run", "--algo", "ra-ucb", "--env", "riskrl/RiskyHalfCheetah-v0", "--risk",
+                  "var:0.1", "--out", "{tmp}/r"],  # (the non-coherence hint came first)
+                 "RAUCB needs an environment with a weak simulator",
+                 marks=pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
+                                          reason="mujoco (an optional extra) is not installed")),
     (["run", "--algo", "icvar-rm", "--env", "riskrl/TabularMDP-v0", "--teacher-kwargs",
       "temperature=2", "--out", "{tmp}/r"],
      "teacher_kwargs are given but no algorithm of the grid (icvar-rm) learns from a"),

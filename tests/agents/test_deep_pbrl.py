@@ -722,3 +722,15 @@ def test_unknown_env_id_and_the_likelihood_ratio_hint():
     # closed form: the loop it replaced hung at alpha = 1e-300
     n = _fewest_for_two_tail(1e-300)
     assert np.ceil(1e-300 * n - 1e-12) >= 2 and n % 2 == 0
+
+
+def test_check_env_id_sees_through_module_prefixes_and_names_the_space():
+    """'module:id' got past the check by id (and failed later with the old message)."""
+    import gymnasium
+
+    with pytest.raises(InvalidParameterError, match=r"has a Discrete action space"):
+        DeepPbRL.check_env_id("riskrl.envs:riskrl/RobotNavigation-v0")
+    DeepPbRL.check_env_id("riskrl.envs:riskrl/RiskyHalfCheetah-v0")  # accepted
+    env = gymnasium.make("riskrl/TabularMDP-v0")
+    with pytest.raises(InvalidParameterError, match=r"has a Discrete action space"):
+        DeepPbRL(env_id=env, **TINY)._validate_params()

@@ -458,6 +458,18 @@ def test_a_sweep_where_every_cell_failed_says_none_finished(tmp_path):
                                           r".* keeps the config; fix the cause below.*"
                                           r"RuntimeError: this stand-in always fails"):
         run_sweep(config, tmp_path / "run", workers=1, max_retries=0, quiet=True)
+    # a cell's table from an earlier run is still in the folder (here planted; the cell is
+    # rerun since its agent is missing): "none finished" would be wrong
+    from riskrl.experiments import _rundir
+
+    run_sweep({**config, "algo": "standin_agent:TabularStandIn"}, tmp_path / "other",
+              workers=1, quiet=True)
+    cell_id = expand_grid(resolve_config(config))[0]["cell_id"]
+    table = next((tmp_path / "other" / "cells").glob("*[0-9a-f].parquet"))
+    (tmp_path / "run" / "cells" / f"{cell_id}.parquet").write_bytes(table.read_bytes())
+    assert cell_id in _rundir.finished_cells(tmp_path / "run")
+    with pytest.raises(SweepError, match=r"2 of 2 cells failed; the finished ones are saved"):
+        run_sweep(config, tmp_path / "run", workers=1, max_retries=0, quiet=True)
 
 
 def _tiny_result(with_eval: bool = True):

@@ -329,7 +329,8 @@ class DeepPbRL(BaseAgent):
                      else None)
         self.check_env_id(env_id)
         if act_space is not None and not isinstance(act_space, gymnasium.spaces.Box):
-            raise InvalidParameterError(_DISCRETE.format(env_id=env_id))
+            raise InvalidParameterError(_DISCRETE.format(env_id=env_id,
+                                                         space=type(act_space).__name__))
         if horizon is not None and horizon != self.horizon:
             how = ("DeepPbRL sets the env's horizon from its 'horizon' parameter; set that one "
                    "instead." if env_id in ENV_IDS else
@@ -352,8 +353,9 @@ class DeepPbRL(BaseAgent):
         before any env is made (the experiment runner calls it first)."""
         from riskrl.envs import ENV_IDS
 
-        if env_id in ENV_IDS and env_id != "riskrl/RiskyHalfCheetah-v0":
-            raise InvalidParameterError(_DISCRETE.format(env_id=env_id))
+        name = str(env_id).rpartition(":")[2] if ":" in str(env_id) else env_id  # module:id
+        if name in ENV_IDS and name != "riskrl/RiskyHalfCheetah-v0":
+            raise InvalidParameterError(_DISCRETE.format(env_id=env_id, space="Discrete"))
 
     def _env_spec(self) -> tuple[str, dict[str, Any]]:
         from riskrl.envs import ENV_IDS
@@ -752,9 +754,9 @@ class DeepPbRL(BaseAgent):
 
 
 _DISCRETE = ("DeepPbRL needs a Box action space and flat Box observations (e.g. "
-             "riskrl/RiskyHalfCheetah-v0 or a MuJoCo env); {env_id!r} has discrete actions. "
-             "For discrete actions use RAUCB or KOVI (ra-ucb, kovi), or on tabular models the "
-             "preference learners (ra-pbrl, pbop, icvar-rlhf).")
+             "riskrl/RiskyHalfCheetah-v0 or a MuJoCo env); {env_id!r} has a {space} action "
+             "space. For discrete actions use RAUCB or KOVI (ra-ucb, kovi), or on tabular "
+             "models the preference learners (ra-pbrl, pbop, icvar-rlhf).")
 
 
 def _fewest_for_two_tail(alpha: float) -> int:

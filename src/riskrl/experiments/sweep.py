@@ -304,8 +304,9 @@ def run_sweep(
             frame = _rundir.merge(out, cells)
     if failures:
         cell, exc = failures[0]
+        kept = _rundir.finished_cells(out) & {c["cell_id"] for c in cells}
         saved = (f"none finished (the folder {str(out)!r} keeps the config; fix the cause "
-                 "below, then re-run)" if len(failures) == len(cells) else
+                 "below, then re-run)" if not kept else
                  f"the finished ones are saved in {str(out)!r} (re-run the same command to "
                  "retry the others)")
         raise SweepError(
