@@ -8,6 +8,14 @@ indicator of each (s, a) being visited), a Bradley-Terry teacher (temperature 1)
 every episode, exact, from :mod:`riskrl.planning.trajectory`; mean and 95% band over seeds
 (the paper: 50 seeds; ``quick``: 2 seeds and 150 episodes).
 
+What each learner optimises: RA-PbRL the cell's objective (static or nested CVaR of the
+trajectory reward); PbOP the mean (risk-neutral); ICVaR-RLHF the iterated (nested) CVaR with a
+Markov policy of a per-step reward model, in the static runs too. All three are scored in the
+cell's objective, against the true model's optimum. ``ra_pbrl_lowest`` compares headline
+regrets, and ICVaR-RLHF's headline includes its random reference trajectory; compare with its
+"own policy x2" row too (``benchmarks/RESULTS_ra_pbrl.md`` discusses the 10-seed results,
+including runs whose pair collapses to one suboptimal policy).
+
 Choices the paper leaves open, documented here: the confidence radii are the paper's times
 ``scale`` (default 0.1, the same for all three learners: the theoretical constants explore for
 far longer than K = 1000 episodes); seeds give the model, w* and the teacher's noise through
