@@ -198,11 +198,45 @@ def test_reproduction_writes_plot_parquet_and_table(tmp_path):
     assert (tmp_path / "regret_nested_alpha0.2.png").stat().st_size > 0
     long = pd.read_parquet(tmp_path / "results.parquet")
     assert len(long) == 3 * 12 and set(long["algo"]) == {"RA-PbRL", "PbOP", "ICVaR-RLHF"}
-    assert {"final_regret", "slope_2nd_half", "frac_models_optima_differ",
-            "ra_pbrl_lowest"} <= set(table.columns)
+    assert {"final_regret", "slope_2nd_half", "linear_runs", "stuck_runs",
+            "frac_models_optima_differ", "ra_pbrl_lowest"} <= set(table.columns)
     ra = long[long["algo"] == "RA-PbRL"]
     np.testing.assert_allclose(table.loc[table["algorithm"] == "RA-PbRL", "final_regret"],
                                ra["regret"].sum())
+
+
+def test_reproduction_counts_linear_and_stuck_runs():
+    """The table's per-run shapes, on hand-made regret curves (K = 100): a constant positive
+    regret is linear and stuck; sqrt(k) - sqrt(k - 1) (cumulative sqrt(K), slope 1/2) neither;
+    cumulative k^0.94 is not linear and k^0.96 is (exact slopes on both sides of 0.95); a run
+    that ends at zero regret is not stuck, nor is a constant one that wobbles by 1e-6 or one
+    whose regret keeps changing (two pairs alternating, which is linear); one that last
+    differs from its final value at episode 69 is stuck, at episode 70 not (the tail is
+    episodes 70-99), and neither is linear: halving the regret bends the second half's slope
+    to about 0.73."""
+    from riskrl.experiments.reproductions.ra_pbrl import _run_shapes, _slope
+
+    k = np.arange(1, 101, dtype=np.float64)
+    const = np.full(100, 0.7)
+    sqrt_decay = np.sqrt(k) - np.sqrt(k - 1.0)
+    power = {p: np.diff(np.concatenate([[0.0], k ** p])) for p in (0.94, 0.96)}
+    to_zero = np.where(k <= 50, 1.0, 0.0)
+    wobble = const + 1e-6 * (k % 2)
+    alternating = np.where(k % 2 == 0, 1.0, 0.5)
+    step_69, step_70 = (np.where(np.arange(100) < c, 2.0, 1.0) for c in (70, 71))
+    assert _slope(np.cumsum(const)) == pytest.approx(1.0, abs=1e-12)
+    assert _slope(np.cumsum(sqrt_decay)) == pytest.approx(0.5, abs=1e-12)
+    assert _slope(np.cumsum(step_69)) == pytest.approx(0.73, abs=0.01)
+    assert _run_shapes(np.stack([const])) == (1, 1)
+    assert _run_shapes(np.stack([sqrt_decay])) == (0, 0)
+    assert _run_shapes(np.stack([power[0.94]])) == (0, 0)
+    assert _run_shapes(np.stack([power[0.96]])) == (1, 0)
+    assert _run_shapes(np.stack([to_zero]))[1] == 0
+    assert _run_shapes(np.stack([wobble])) == (1, 0)
+    assert _run_shapes(np.stack([alternating])) == (1, 0)
+    assert _run_shapes(np.stack([step_69])) == (0, 1)
+    assert _run_shapes(np.stack([step_70])) == (0, 0)
+    assert _run_shapes(np.stack([const, sqrt_decay, to_zero, alternating, step_69])) == (2, 2)
 
 
 def test_act_follows_the_history_in_order():

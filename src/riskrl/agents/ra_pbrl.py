@@ -23,10 +23,11 @@ Neither maximisation has a closed form. riskrl's method (each choice documented 
    the static objective the CVaR of the reward is optimised under the optimistic per-node
    kernel of the nested mean pass, alternating the budget b and the policy (warm-started,
    :func:`riskrl.planning._traj_engine.alternating_budget`). ``n_oracle_points`` more oracles
-   run at points of the probe grid (step 3), exact at concrete points, batched per model (one
-   backward pass for all weights; static: one shortfall pass over every attainable budget of
-   every weight). Each candidate is optimal at a point of (a relaxation of) the sets: it "can
-   still be optimal".
+   run at points of the probe grid (step 3), batched per model: exact at concrete points for
+   the nested objective (one backward pass for all weights) and for the static one on trees
+   of at most EXACT_STATIC_NODES nodes (one shortfall pass over every attainable budget of
+   every weight); larger static trees get the alternating search. Each candidate is optimal
+   at a point of (a relaxation of) the sets: it "can still be optimal".
 2. *Elimination.* A candidate is dropped if UCB(pi) < max LCB(pi') with UCB/LCB = V^{pi,+/-} at
    w_hat over the relaxed balls (static: one-pass budget bounds) +- beta s(pi), s(pi) = max over
    the policy's leaves of ||phi||_{V^-1} (risk measures are 1-Lipschitz in the sup norm). No

@@ -14,11 +14,12 @@ Markov policy of a per-step reward model, in the static runs too. All three are 
 cell's objective, against the true model's optimum. ``ra_pbrl_lowest`` compares headline
 regrets, and ICVaR-RLHF's headline includes its random reference trajectory; compare with its
 "own policy x2" row too (``benchmarks/RESULTS_ra_pbrl.md`` discusses the 10-seed results,
-including runs whose pair collapses to one suboptimal policy).
+including the stuck runs and how the comparison changes with ``scale``).
 
 Choices the paper leaves open, documented here: the confidence radii are the paper's times
 ``scale`` (default 0.1, the same for all three learners: the theoretical constants explore for
-far longer than K = 1000 episodes); seeds give the model, w* and the teacher's noise through
+far longer than K = 1000 episodes; at 0.1 some runs get stuck because the sets miss the truth,
+at 0.3 almost none in the counts rows, and the results file compares 0.1, 0.3 and 1); seeds give the model, w* and the teacher's noise through
 independent ``SeedSequence`` children (the same for every algorithm and alpha); ICVaR-RLHF's
 regret counts its own policy and the random reference trajectory it is compared with (both are
 run in the environment), and the table also reports its own policy counted twice.
@@ -27,8 +28,11 @@ Each run writes ``regret_<objective>_alpha<a>.png`` (one per alpha), ``results.p
 row per algorithm, alpha, seed and episode), ``table.md`` / ``table.csv``, prints the table and
 returns it. The table states, per alpha and algorithm, the final cumulative regret (mean and
 95% half-width), the fitted log-log slope of the mean curve over the second half of the
-episodes (< 1: sublinear), whether RA-PbRL ends lowest, and the fraction of models where the
-mean-optimal and CVaR-optimal policies differ (``plant_risky_action=True`` plants a risky action
+episodes (< 1: sublinear), how many runs are linear on their own (``linear_runs``: per-seed
+slope >= 0.95) and how many are stuck (``stuck_runs``: the same positive regret every episode
+over the last 30%, a fixed pair, suboptimal for the cell's objective; for the baselines this
+can be their own objective's optimum), whether RA-PbRL ends lowest, and the fraction of
+models where the mean-optimal and CVaR-optimal policies differ (``plant_risky_action=True`` plants a risky action
 so that they do; then w* is the model's own per-(s, a) reward, R[s, a], which pays the risky
 action most and the trap least).
 
@@ -156,6 +160,25 @@ def _slope(curve: np.ndarray) -> float:
     return float(np.polyfit(np.log(k + 1.0), np.log(y), 1)[0])
 
 
+STUCK_TAIL = 0.3
+"""Fraction of the last episodes over which a run counts as stuck (see :func:`_run_shapes`)."""
+
+
+def _run_shapes(regret: np.ndarray) -> tuple[int, int]:
+    """(linear, stuck) counts over runs (rows of per-episode regret).
+
+    Linear: the run's own log-log slope of cumulative regret over the second half (as
+    :func:`_slope`) is at least 0.95. Stuck: its per-episode regret is one positive constant
+    over the last ``STUCK_TAIL`` of the episodes, i.e. the same suboptimal pair (or pairs of
+    equal value) at every plan there: a run that has stopped learning.
+    """
+    slopes = np.array([_slope(np.cumsum(r)) for r in regret])
+    tail = regret[:, int(np.floor((1.0 - STUCK_TAIL) * regret.shape[1])):]
+    level = np.abs(tail).max(axis=1)
+    stuck = (np.ptp(tail, axis=1) <= 1e-9 * np.maximum(1.0, level)) & (tail.min(axis=1) > 1e-9)
+    return int(np.sum(slopes >= 0.95)), int(np.sum(stuck))
+
+
 def _table(records: list[dict], differ: dict, objective: str) -> Any:
     import pandas as pd
     from scipy import stats
@@ -176,10 +199,12 @@ def _table(records: list[dict], differ: dict, objective: str) -> Any:
                 half = (stats.t.ppf(0.975, n - 1) * final.std(ddof=1) / np.sqrt(n)
                         if n > 1 else float("nan"))
                 finals[label] = final.mean()
+                linear, stuck = _run_shapes(np.stack([r[key] for r in runs]))
                 rows.append({"objective": objective, "alpha": alpha, "algorithm": label,
                              "seeds": n, "episodes": cum.shape[1],
                              "final_regret": float(final.mean()), "ci95": float(half),
                              "slope_2nd_half": _slope(cum.mean(axis=0)),
+                             "linear_runs": linear, "stuck_runs": stuck,
                              "seconds_per_run": float(np.mean([r["seconds"] for r in runs])),
                              "frac_models_optima_differ": differ[alpha]})
         baselines = [finals[k] for k in ("PbOP", "ICVaR-RLHF") if k in finals]
