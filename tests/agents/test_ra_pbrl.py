@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -237,6 +239,12 @@ def test_reproduction_counts_linear_and_stuck_runs():
     assert _run_shapes(np.stack([step_69])) == (0, 1)
     assert _run_shapes(np.stack([step_70])) == (0, 0)
     assert _run_shapes(np.stack([const, sqrt_decay, to_zero, alternating, step_69])) == (2, 2)
+    # too short for a second-half slope (K = 1, 2): NaN, never linear, and no fit warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isnan(_slope(np.ones(1))) and np.isnan(_slope(np.ones(2)))
+        assert _run_shapes(np.ones((2, 2))) == (0, 2)
+        assert _slope(np.cumsum(np.ones(3))) == pytest.approx(1.0, abs=1e-12)
 
 
 def test_act_follows_the_history_in_order():

@@ -18,9 +18,10 @@ including the stuck runs and how the comparison changes with ``scale``).
 
 Choices the paper leaves open, documented here: the confidence radii are the paper's times
 ``scale`` (default 0.1, the same for all three learners: the theoretical constants explore for
-far longer than K = 1000 episodes; at 0.1 some runs get stuck because the sets miss the truth,
-at 0.3 almost none in the counts rows, and the results file compares 0.1, 0.3 and 1); seeds give the model, w* and the teacher's noise through
-independent ``SeedSequence`` children (the same for every algorithm and alpha); ICVaR-RLHF's
+far longer than K = 1000 episodes; at 0.1 some runs get stuck, the confidence sets appearing
+to miss the truth, at 0.3 almost none in the counts rows, and the results file compares 0.1,
+0.3 and 1); seeds give the model, w* and the teacher's noise through independent
+``SeedSequence`` children (the same for every algorithm and alpha); ICVaR-RLHF's
 regret counts its own policy and the random reference trajectory it is compared with (both are
 run in the environment), and the table also reports its own policy counted twice.
 
@@ -32,9 +33,9 @@ episodes (< 1: sublinear), how many runs are linear on their own (``linear_runs`
 slope >= 0.95) and how many are stuck (``stuck_runs``: the same positive regret every episode
 over the last 30%, a fixed pair, suboptimal for the cell's objective; for the baselines this
 can be their own objective's optimum), whether RA-PbRL ends lowest, and the fraction of
-models where the mean-optimal and CVaR-optimal policies differ (``plant_risky_action=True`` plants a risky action
-so that they do; then w* is the model's own per-(s, a) reward, R[s, a], which pays the risky
-action most and the trap least).
+models where the mean-optimal and CVaR-optimal policies differ (``plant_risky_action=True``
+plants a risky action so that they do; then w* is the model's own per-(s, a) reward,
+R[s, a], which pays the risky action most and the trap least).
 
 References
 ----------
@@ -151,11 +152,12 @@ def _differs(objective: str, alpha: float, seed: int, plant: bool, embedding: st
 
 
 def _slope(curve: np.ndarray) -> float:
-    """Least-squares slope of log(cumulative regret) on log(episode), second half."""
+    """Least-squares slope of log(cumulative regret) on log(episode), second half; NaN where
+    the second half has fewer than two episodes or a cumulative regret of 0."""
     K = curve.size
     k = np.arange(K // 2, K)
     y = curve[k]
-    if np.any(y <= 0):
+    if k.size < 2 or np.any(y <= 0):
         return float("nan")
     return float(np.polyfit(np.log(k + 1.0), np.log(y), 1)[0])
 
