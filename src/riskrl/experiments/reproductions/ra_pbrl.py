@@ -195,13 +195,14 @@ def _table(records: list[dict], differ: dict, objective: str) -> Any:
             for label, key in ((algo, "regret"), (f"{algo} (own policy x2)", "regret_policy")):
                 if key == "regret_policy" and algo != "ICVaR-RLHF":
                     continue
-                cum = np.cumsum(np.stack([r[key] for r in runs]), axis=1)
+                regret = np.stack([r[key] for r in runs])
+                cum = np.cumsum(regret, axis=1)
                 final = cum[:, -1]
                 n = final.size
                 half = (stats.t.ppf(0.975, n - 1) * final.std(ddof=1) / np.sqrt(n)
                         if n > 1 else float("nan"))
                 finals[label] = final.mean()
-                linear, stuck = _run_shapes(np.stack([r[key] for r in runs]))
+                linear, stuck = _run_shapes(regret)
                 rows.append({"objective": objective, "alpha": alpha, "algorithm": label,
                              "seeds": n, "episodes": cum.shape[1],
                              "final_regret": float(final.mean()), "ci95": float(half),
